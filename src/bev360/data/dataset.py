@@ -1,0 +1,172 @@
+"""The Dur360BEV dataset: upright dual-fisheye image + BEV targets per frame, camera-only by default.
+
+Facts: data_and_eval.md §1 (layout, split pickle), §2 (loader behaviour and its quirks). Differences from the
+reference, on purpose: ``len`` is the number of split items, not timestamp lines (§6.9); empty frames give
+``boxes`` of shape (0, 7), not (0, 9) (§6.7); LiDAR and oxts are read only when asked (§6.12).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from bev360.data import layout as L
+from bev360.data.images import raw_to_upright
+from bev360.data.targets import CLASS_GROUPS, MODES, class_boxes, rasterize_labels
+from bev360.geometry.grid import BEVGrid
+
+SPLITS = ("train", "val", "all")
+#: The reference calls the held-out block ``test_indices``; it is the validation set (§1.7).
+_SPLIT_KEY = {"train": "train_indices", "val": "test_indices"}
+
+
+def _as_grid(grid: BEVGrid | Mapping[str, Any] | None) -> BEVGrid:
+    if grid is None or isinstance(grid, BEVGrid):
+        return grid or BEVGrid()
+    if isinstance(grid, Mapping):
+        return BEVGrid(**{k: v for k, v in grid.items() if k != "_target_"})
+    raise TypeError(f"grid must be a BEVGrid or a mapping of its fields, got {type(grid).__name__}")
+
+
+def _as_image_size(image_size: Sequence[int] | None) -> tuple[int, int] | None:
+    if image_size is None:
+        return None
+    size = tuple(int(v) for v in image_size)
+    if len(size) != 2 or min(size) <= 0:
+        raise ValueError(f"image_size must be (height, width) with positive values, got {image_size}")
+    return size  # type: ignore[return-value]
+
+
+class Dur360BEVDataset(Dataset):
+    """Frames of one split of a Dur360BEV root; validates the layout on construction.
+
+    Items: ``image`` float32 (3, H, W) in [0, 1], upright (640 × 1280 for the real data, or ``image_size``);
+    ``bev_seg`` (len(classes), R, C), ``center`` (1, R, C), ``offset`` (2, R, C) float32; ``boxes`` float32
+    (N, 7) vehicle boxes; ``stem`` str; ``index`` int (position in the sorted stem list, the split-pickle
+    index); ``points`` float32 (N, 9) if ``load_lidar``; ``oxts`` float64 (6,) if ``load_oxts`` (float64 keeps
+    GPS precision, §6.14).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        version: str = "initial",
+        load_lidar: bool = False,
+        load_oxts: bool = False,
+        target_mode: str = "legacy",
+        classes: Sequence[str] = ("vehicle",),
+        image_size: Sequence[int] | None = None,
+        grid: BEVGrid | Mapping[str, Any] | None = None,
+    ) -> None:
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+        if version not in L.VERSIONS:
+            raise ValueError(f"unknown dataset version {version!r}; expected one of {L.VERSIONS}")
+        if target_mode not in MODES:
+            raise ValueError(f"unknown target_mode {target_mode!r}; expected one of {MODES}")
+        self.classes = tuple(classes)
+        unknown = [c for c in self.classes if c not in CLASS_GROUPS]
+        if not self.classes or unknown or len(set(self.classes)) != len(self.classes):
+            raise ValueError(
+                f"classes must be distinct groups from {tuple(CLASS_GROUPS)}, got {self.classes}"
+            )
+        self.layout = L.Layout(root)
+        self.split, self.version = split, version
+        self.load_lidar, self.load_oxts = bool(load_lidar), bool(load_oxts)
+        self.target_mode = target_mode
+        self.image_size = _as_image_size(image_size)
+        self.grid = _as_grid(grid)
+
+        self.stems = L.check_layout(
+            self.layout.root,
+            version,
+            require_lidar=self.load_lidar,
+            require_oxts=self.load_oxts,
+            require_split=split != "all",
+        )
+        if split == "all":
+            self.indices = np.arange(len(self.stems), dtype=np.int64)
+        else:
+            split_path = self.layout.split_path(version)
+            self.indices = L.read_split(split_path)[_SPLIT_KEY[split]]
+            if self.indices.size and self.indices.max() >= len(self.stems):
+                raise L.DatasetLayoutError(
+                    f"{split_path}: {_SPLIT_KEY[split]} index {int(self.indices.max())} is out of range for "
+                    f"{len(self.stems)} frames",
+                    self.layout.root,
+                )
+
+    def __len__(self) -> int:
+        return int(self.indices.size)
+
+    def _load_image(self, stem: str) -> torch.Tensor:
+        img = raw_to_upright(L.read_image(self.layout.image_path(stem)))
+        if self.image_size is not None:
+            h, w = self.image_size
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"item {i} out of range for the {self.split!r} split of {n} frames")
+        index = int(self.indices[i])
+        stem = self.stems[index]
+        objects = L.read_labels(self.layout.label_path(stem))
+        targets = rasterize_labels(objects, mode=self.target_mode, classes=self.classes, grid=self.grid)
+        item: dict[str, Any] = {
+            "image": self._load_image(stem),
+            "bev_seg": torch.from_numpy(targets["bev_seg"]),
+            "center": torch.from_numpy(targets["center"]),
+            "offset": torch.from_numpy(targets["offset"]),
+            "boxes": torch.from_numpy(class_boxes(objects, "vehicle").astype(np.float32)),
+            "stem": stem,
+            "index": index,
+        }
+        if self.load_lidar:
+            item["points"] = torch.from_numpy(L.read_lidar(self.layout.lidar_path(stem)))
+        if self.load_oxts:
+            item["oxts"] = torch.from_numpy(L.read_oxts(self.layout.oxts_path(stem)))
+        return item
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(root={str(self.layout.root)!r}, split={self.split!r}, version={self.version!r}, "
+            f"frames={len(self)}, target_mode={self.target_mode!r})"
+        )
+
+
+#: Keys whose per-item sizes vary and so stay lists in a batch.
+_LIST_KEYS = ("boxes", "stem", "points")
+
+
+def collate_bev(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Batch dataset items: stack fixed-size tensors, keep ``boxes``/``stem``/``points`` as lists."""
+    if not items:
+        raise ValueError("collate_bev got an empty batch")
+    keys = set(items[0])
+    for k, item in enumerate(items[1:], start=1):
+        if set(item) != keys:
+            raise ValueError(f"batch item {k} has keys {sorted(item)}, item 0 has {sorted(keys)}")
+    batch: dict[str, Any] = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        if key in _LIST_KEYS:
+            batch[key] = values
+        elif key == "index":
+            batch[key] = torch.as_tensor(values, dtype=torch.int64)
+        elif isinstance(values[0], torch.Tensor):
+            shapes = {tuple(v.shape) for v in values}
+            if len(shapes) > 1:
+                raise ValueError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}")
+            batch[key] = torch.stack(values)
+        else:
+            batch[key] = values
+    return batch

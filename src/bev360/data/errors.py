@@ -1,0 +1,52 @@
+"""Exceptions raised by the data layer: bad dataset trees, bad files, bad downloads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+#: The official tree (data_and_eval.md §1.1), shown in every layout error so the fix is obvious.
+EXPECTED_TREE = """\
+<root>/
+  image/          data/NNNNNNNNNN.png, timestamps.txt
+  labels/         data/NNNNNNNNNN.txt, timestamps.txt, dataformat.txt
+  ouster_points/  data/NNNNNNNNNN.bin, timestamps.txt, dataformat.txt   (only needed with LiDAR)
+  oxts/           data/NNNNNNNNNN.txt, timestamps.txt, dataformat.txt   (only needed with oxts)
+  metadata/       dataset_indices.pkl (ext: dataset_ext_indices.pkl, comp: dataset_comp_indices.pkl), os1.json
+  md5sums.txt"""
+
+#: How to obtain a dataset in that tree.
+HOW_TO_GET_DATA = """\
+Get the data with one of:
+  python -m bev360.data download initial --out <dir>     (Hugging Face TomEeee/Dur360BEV, gated: accept the terms
+                                                          and run `huggingface-cli login` or set HF_TOKEN)
+  python -m bev360.data synth --out <dir> --frames 240   (synthetic frames in the same layout)"""
+
+
+class DatasetLayoutError(Exception):
+    """A dataset root does not follow the Dur360BEV layout (missing or inconsistent files)."""
+
+    def __init__(self, problem: str, root: str | Path | None = None, hint: bool = True) -> None:
+        self.problem = problem
+        self.root = None if root is None else Path(root)
+        parts = [problem if root is None else f"{problem} (dataset root: {root})"]
+        if hint:
+            parts += ["Expected layout:", EXPECTED_TREE, HOW_TO_GET_DATA]
+        super().__init__("\n".join(parts))
+
+
+class DatasetFormatError(DatasetLayoutError, ValueError):
+    """One file of the dataset is present but malformed (names the file and, for text, the line)."""
+
+    def __init__(self, path: str | Path, problem: str, line: int | None = None) -> None:
+        self.path = Path(path)
+        self.line = line
+        where = f"{path}" if line is None else f"{path}, line {line}"
+        super().__init__(f"{where}: {problem}", hint=False)
+
+
+class DatasetDownloadError(RuntimeError):
+    """Downloading, verifying, joining, extracting or merging the release archives failed."""
+
+
+class UnsafeArchiveError(DatasetDownloadError):
+    """A tar member would write outside the output folder or is not a regular file/directory/safe link."""
