@@ -1,0 +1,441 @@
+"""Coarse/fine (PointBeV-style) BEV sampler: sampled pillars → embedding + height MLP → sparse U-Net → sparse heads.
+
+Facts: model_and_training.md §3.3–§3.9 (architecture), §4.5 (losses), §6.2 (parameter counts), §9.3 (quirks).
+
+Training runs two passes through the same layers: N_coarse random pillars, then N_fine pillars around the
+N_anchor best coarse scores; the two outputs are averaged where both sampled. Evaluation runs one pass over all
+pillars. Every op is pure PyTorch (``bev360.models.sparse``); cost at the two finest U-Net levels scales with the
+number of sampled pillars.
+
+``compat="paper"`` keeps the reference behaviour that moves published numbers: one coarse permutation shared by
+the batch, fine truncation in raster order of the lattice index (not by score), and a Fourier embedding of raw
+metres (x forward, y left, z **down**, the reference's frame, §1.2), which aliases to a handful of codes (§9.3.2).
+``compat="clean"`` draws one permutation per sample, keeps the best-scoring fine pillars, and embeds grid
+coordinates normalised to [−1, 1] (``BEVGrid.normalized_coords``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from bev360.geometry import BEVGrid, DualFisheyeCamera
+from bev360.models.heads import SparseHeads
+from bev360.models.sparse import (
+    CONV_MODES,
+    DENSE_THRESHOLD,
+    SparseBatchNorm,
+    SparseInverseConv2d,
+    SparseLayout,
+    SparseMap,
+    SparseMaxPool2d,
+    SubMConv2d,
+    sparse_add,
+    sparse_relu,
+    submanifold_conv2d,
+)
+
+COMPAT_MODES = ("clean", "paper")
+OUTPUT_KEYS = ("seg", "center", "offset")
+
+
+def fourier_frequencies(num_freqs: int) -> list[float]:
+    """Frequencies b_k = 2^(k−1) in integer arithmetic: {0, 1, 2, 4, …} (b_0 = 0 as the reference, §3.4)."""
+    return [float(2 ** (k - 1)) if k > 0 else 0.0 for k in range(num_freqs)]
+
+
+class FourierEmbedding(nn.Module):
+    """γ(p) = [cos 2πb_k p, sin 2πb_k p] per coordinate → MLP 6F → 256 → 256 → out (GELU), added per 3D point."""
+
+    def __init__(self, out_channels: int = 128, num_freqs: int = 8, hidden_channels: int = 256) -> None:
+        super().__init__()
+        if num_freqs < 1:
+            raise ValueError(f"FourierEmbedding needs num_freqs >= 1, got {num_freqs}")
+        self.freqs = fourier_frequencies(num_freqs)
+        self.in_features = 3 * 2 * num_freqs
+        self.mlp = nn.Sequential(
+            nn.Linear(self.in_features, hidden_channels),
+            nn.GELU(),
+            nn.Linear(hidden_channels, hidden_channels),
+            nn.GELU(),
+            nn.Linear(hidden_channels, out_channels),
+        )
+
+    def encode(self, coords: Tensor) -> Tensor:
+        """(..., 3) coordinates → (..., 6F) Fourier features, ordered [cos_0..cos_F−1, sin_0..sin_F−1] per axis."""
+        b = torch.tensor(self.freqs, dtype=torch.float64, device=coords.device)
+        # Phases reduced modulo one period in float64: b·p reaches 64·50 = 3200 cycles for raw metres, where
+        # float32 would lose ~1e-3 rad; the exact aliasing of §9.3.2 then holds to rounding.
+        cycles = coords.to(torch.float64)[..., None] * b
+        phase = 2.0 * math.pi * (cycles - torch.floor(cycles))
+        enc = torch.cat((torch.cos(phase), torch.sin(phase)), dim=-1)  # (..., 3, 2F)
+        return enc.flatten(-2)
+
+    def forward(self, coords: Tensor) -> Tensor:
+        """(..., 3) coordinates → (..., out_channels)."""
+        w = self.mlp[0].weight
+        return self.mlp(self.encode(coords).to(w.dtype))
+
+
+class SparseBasicBlock(nn.Module):
+    """Two SubM 3×3 convs with BN (ReLU after the first), then the residual add when widths match, then ReLU.
+
+    A block that changes width has no residual, as the reference (§9.3.5); its 1×1+BN "downsample" branch,
+    computed there but never added, is left out here.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, mode: str, dense_threshold: float) -> None:
+        super().__init__()
+        self.conv1 = SubMConv2d(in_channels, out_channels, 3, mode=mode, dense_threshold=dense_threshold)
+        self.bn1 = SparseBatchNorm(out_channels)
+        self.conv2 = SubMConv2d(out_channels, out_channels, 3, mode=mode, dense_threshold=dense_threshold)
+        self.bn2 = SparseBatchNorm(out_channels)
+        self.residual = in_channels == out_channels
+
+    def forward(self, x: SparseMap) -> SparseMap:
+        """(N, C_in) on layout L → (N, C_out) on L."""
+        y = sparse_relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        if self.residual:
+            y = sparse_add(y, x)
+        return sparse_relu(y)
+
+
+class _UpStage(nn.Module):
+    """Inverse conv onto the pre-pool layout + BN (the skip is added by the caller, no activation after)."""
+
+    def __init__(self, in_channels: int, out_channels: int, mode: str, dense_threshold: float) -> None:
+        super().__init__()
+        self.conv = SparseInverseConv2d(
+            in_channels, out_channels, 3, 2, 1, mode=mode, dense_threshold=dense_threshold
+        )
+        self.bn = SparseBatchNorm(out_channels)
+
+    def forward(self, x: SparseMap, target: SparseLayout) -> SparseMap:
+        """Coarse features → features on ``target``."""
+        return self.bn(self.conv(x, target))
+
+
+class SparseUNet(nn.Module):
+    """The §3.7 sparse U-Net (mid_c = 64): 7×7 stem, 3 levels of blocks and max-pools, 3 inverse convs + skips.
+
+    ``fine_mode`` sets how the two finest levels (the input grid and its first pooling) compute ("auto": gather
+    below ``dense_threshold`` occupancy, masked-dense above); the coarser levels are nearly full after two
+    poolings and use the masked-dense ops (``coarse_mode``).
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 128,
+        mid_channels: int = 64,
+        fine_mode: str = "auto",
+        coarse_mode: str = "dense",
+        dense_threshold: float = DENSE_THRESHOLD,
+    ) -> None:
+        super().__init__()
+        c1, c2, c3 = mid_channels, 2 * mid_channels, 4 * mid_channels
+        fm, cm, t = fine_mode, coarse_mode, dense_threshold
+        self.first = nn.ModuleDict(
+            {"conv": SubMConv2d(in_channels, c1, 7, mode=fm, dense_threshold=t), "bn": SparseBatchNorm(c1)}
+        )
+        self.layer_1 = nn.Sequential(SparseBasicBlock(c1, c1, fm, t), SparseBasicBlock(c1, c1, fm, t))
+        self.down_1 = SparseMaxPool2d(3, 2, 1, mode=fm, dense_threshold=t)
+        self.layer_2 = nn.Sequential(SparseBasicBlock(c1, c2, fm, t), SparseBasicBlock(c2, c2, fm, t))
+        self.down_2 = SparseMaxPool2d(3, 2, 1, mode=fm, dense_threshold=t)
+        self.layer_3 = nn.Sequential(SparseBasicBlock(c2, c3, cm, t), SparseBasicBlock(c3, c3, cm, t))
+        self.down_3 = SparseMaxPool2d(3, 2, 1, mode=cm, dense_threshold=t)
+        self.up_3 = _UpStage(c3, c2, cm, t)
+        self.up_2 = _UpStage(c2, c1, fm, t)
+        self.up_1 = _UpStage(c1, in_channels, fm, t)
+        self.out_channels = in_channels
+
+    def forward(self, x: SparseMap) -> SparseMap:
+        """(N, C) pillar features on layout L → (N, C) on L."""
+        a = sparse_relu(self.first["bn"](self.first["conv"](x)))
+        a = self.layer_1(a)
+        skip_2 = self.down_1(a)  # (N₁, 64) at ½ resolution
+        b = self.layer_2(skip_2)
+        skip_3 = self.down_2(b)  # (N₂, 128) at ¼
+        c = self.layer_3(skip_3)
+        d = self.down_3(c)  # (N₃, 256) at ⅛
+        u = sparse_add(self.up_3(d, skip_3.layout), skip_3)
+        u = sparse_add(self.up_2(u, skip_2.layout), skip_2)
+        return sparse_add(self.up_1(u, x.layout), x)  # skip 1 = the U-Net input
+
+
+class CoarseFineSampler(nn.Module):
+    """PointBeV-style sampler: ``forward(feats (B, C, h, w)) -> dict(seg, center, offset, mask)`` on the BEV grid.
+
+    Args:
+        in_channels: channels of the stride-8 feature map (the neck's output, 128).
+        grid, camera: the BEV lattice and the camera projecting it into the feature map.
+        compat: "clean" or "paper" (see the module docstring).
+        n_coarse, n_anchor, n_fine: pillars per sample of the coarse pass, anchors, pillars of the fine pass
+            (0 disables the fine pass).
+        fine_window: side of the square window dilating each anchor (odd).
+        embed, embed_freqs: add the Fourier coordinate embedding with that many frequencies per axis.
+        mid_channels: width of the U-Net's first level (64).
+        out_channels: width of the pillar features, U-Net input/output and heads (128).
+        conv_mode, dense_threshold: how the finest U-Net levels and the heads compute ("auto", "gather", "dense").
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        grid: BEVGrid,
+        camera: DualFisheyeCamera,
+        compat: str = "clean",
+        n_coarse: int = 2500,
+        n_anchor: int = 100,
+        n_fine: int = 2500,
+        fine_window: int = 9,
+        embed: bool = True,
+        embed_freqs: int = 8,
+        mid_channels: int = 64,
+        out_channels: int = 128,
+        conv_mode: str = "auto",
+        dense_threshold: float = DENSE_THRESHOLD,
+    ) -> None:
+        super().__init__()
+        num_cells = grid.rows * grid.cols
+        if compat not in COMPAT_MODES:
+            raise ValueError(f"CoarseFineSampler compat must be one of {COMPAT_MODES}, got {compat!r}")
+        if conv_mode not in CONV_MODES:
+            raise ValueError(f"CoarseFineSampler conv_mode must be one of {CONV_MODES}, got {conv_mode!r}")
+        if not 1 <= n_coarse <= num_cells:
+            raise ValueError(
+                f"n_coarse={n_coarse} must lie in [1, {num_cells}] for a {grid.rows}×{grid.cols} grid"
+            )
+        if not 0 <= n_fine <= num_cells:
+            raise ValueError(
+                f"n_fine={n_fine} must lie in [0, {num_cells}] for a {grid.rows}×{grid.cols} grid"
+            )
+        if n_fine > 0 and not 1 <= n_anchor <= n_coarse:
+            raise ValueError(
+                f"n_anchor={n_anchor} must lie in [1, n_coarse={n_coarse}]: anchors are coarse pillars"
+            )
+        if fine_window < 1 or fine_window % 2 == 0:
+            raise ValueError(f"fine_window must be a positive odd size, got {fine_window}")
+        self.in_channels = int(in_channels)
+        self.grid, self.camera, self.compat = grid, camera, compat
+        self.n_coarse, self.n_anchor, self.n_fine, self.fine_window = n_coarse, n_anchor, n_fine, fine_window
+        self.conv_mode, self.dense_threshold = conv_mode, dense_threshold
+        n_h = grid.num_heights
+
+        # Lattice projected once; non-persistent so checkpoints stay geometry-free and .to(device) moves it.
+        lattice = grid.lattice(torch.float64)  # (R, C, H, 3) LiDAR frame, z up
+        uv = camera.project(lattice).reshape(num_cells, n_h, 2)
+        self.register_buffer("lattice_uv", uv.to(torch.float32), persistent=False)
+        if compat == "paper":
+            # The reference's frame for the embedding: x forward, y left, z down (raw metres, §1.2).
+            coords = torch.stack((lattice[..., 0], lattice[..., 1], -lattice[..., 2]), dim=-1)
+        else:
+            coords = grid.normalized_coords(torch.float64)
+        self.register_buffer(
+            "embed_coords", coords.reshape(num_cells, n_h, 3).to(torch.float32), persistent=False
+        )
+
+        self.embedding = FourierEmbedding(self.in_channels, embed_freqs) if embed else None
+        self.height_mlp = nn.Sequential(
+            nn.Linear(self.in_channels * n_h, out_channels),
+            nn.ReLU(inplace=True),
+            nn.Linear(out_channels, out_channels),
+            nn.ReLU(inplace=True),
+            nn.Linear(out_channels, out_channels),
+            nn.ReLU(inplace=True),
+            nn.Linear(out_channels, out_channels),
+        )
+        self.unet = SparseUNet(
+            out_channels, mid_channels, fine_mode=conv_mode, dense_threshold=dense_threshold
+        )
+        self.heads = SparseHeads(out_channels, out_channels)
+        # (parameter copies, table, autocast state) of the last evaluation embedding, see _dense_embedding.
+        self._embedding_cache: tuple[list[Tensor], Tensor, tuple[bool, torch.dtype]] | None = None
+
+    @classmethod
+    def default_neck(cls, in_channels: tuple[int, int]) -> nn.Module:
+        """The neck this sampler is paired with in the reference: AGP to 128 channels (§3.2)."""
+        from bev360.models.necks import AGPNeck
+
+        return AGPNeck(in_channels, 128)
+
+    # ------------------------------------------------------------------ module plumbing
+    def train(self, mode: bool = True) -> CoarseFineSampler:
+        """Switch mode and drop the cached evaluation embedding."""
+        self._embedding_cache = None
+        return super().train(mode)
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], *args: Any, **kwargs: Any) -> CoarseFineSampler:
+        self._embedding_cache = None  # a device/dtype move invalidates the cached table
+        return super()._apply(fn, *args, **kwargs)
+
+    def param_breakdown(self) -> dict[str, int]:
+        """Parameter count per part (embedding, height MLP, U-Net, heads)."""
+        parts = {
+            "embedding": self.embedding,
+            "height_mlp": self.height_mlp,
+            "unet": self.unet,
+            "heads": self.heads,
+        }
+        return {k: sum(p.numel() for p in m.parameters()) if m is not None else 0 for k, m in parts.items()}
+
+    # ------------------------------------------------------------------ selection
+    @property
+    def num_cells(self) -> int:
+        return self.grid.rows * self.grid.cols
+
+    def coarse_indices(self, batch_size: int, device: torch.device) -> Tensor:
+        """(B, n_coarse) flat BEV indices (row·cols + col) of random distinct pillars."""
+        if self.compat == "paper":
+            # The reference draws one permutation per forward, shared by every sample (§3.5).
+            perm = torch.randperm(self.num_cells, device=device)[: self.n_coarse]
+            return perm.expand(batch_size, -1)
+        return torch.rand(batch_size, self.num_cells, device=device).topk(self.n_coarse, dim=1).indices
+
+    def select_fine(self, score: Tensor) -> Tensor:
+        """(B, 1, R, C) coarse scores (0 where unsampled) → (B, n_fine) flat indices of the fine pillars.
+
+        The top ``n_anchor`` scores per sample are dilated by a ``fine_window`` square (max-pool). Active pillars
+        (inside a window) come first, then uniformly random inactive ones fill up to ``n_fine``. Among active ones,
+        "clean" ranks by the window's best anchor score (the max-pooled score), so truncation keeps the best
+        neighbourhoods; "paper" ranks by raster order of the reference lattice index (§3.6, §9.3.8). One batched
+        topk over a sort key; active keys lie in (1, 2], random keys in [0, 1).
+        """
+        b, _, rows, cols = score.shape
+        flat = score.detach().to(torch.float32).reshape(b, rows * cols)
+        top = flat.topk(self.n_anchor, dim=1).indices
+        if self.compat == "paper":
+            anchors = torch.zeros_like(flat).scatter_(1, top, 1.0)
+        else:
+            # Anchors only where a pillar was scored: an unsampled cell (score 0) never seeds a window.
+            anchors = torch.zeros_like(flat).scatter_(1, top, flat.gather(1, top))
+        k = self.fine_window
+        dilated = F.max_pool2d(anchors.view(b, 1, rows, cols), k, 1, k // 2).reshape(b, rows * cols)
+        active = dilated > 0
+        if self.compat == "paper":
+            # Lattice raster index of BEV cell (row, col): the lattice runs rear→front and right→left (§3.4),
+            # i.e. the reverse of the BEV flat order.
+            raster = (rows * cols - 1) - torch.arange(rows * cols, device=flat.device, dtype=torch.float32)
+            rank = 2.0 - raster / (rows * cols)
+        else:
+            rank = 1.0 + dilated
+        key = torch.where(active, rank, torch.rand_like(flat))
+        return key.topk(self.n_fine, dim=1).indices
+
+    # ------------------------------------------------------------------ one pass
+    def _layout(self, idx: Tensor) -> SparseLayout:
+        b, n = idx.shape
+        bi = torch.arange(b, device=idx.device)[:, None].expand(b, n)
+        sites = torch.stack((bi, idx // self.grid.cols, idx % self.grid.cols), dim=-1).reshape(b * n, 3)
+        return SparseLayout(sites, b, self.grid.shape)
+
+    def _all_pillars(self, batch_size: int, device: torch.device) -> Tensor:
+        return torch.arange(self.num_cells, device=device).expand(batch_size, -1)
+
+    def _dense_embedding(self) -> Tensor:
+        """(R·C, H, C) embedding of every lattice point; cached while parameters stay bit-identical and no grad."""
+        assert self.embedding is not None
+        if self.training or torch.is_grad_enabled():
+            return self.embedding(self.embed_coords)
+        params = [p.detach() for p in self.embedding.parameters()]
+        autocast = (
+            torch.is_autocast_enabled(params[0].device.type),
+            torch.get_autocast_dtype(params[0].device.type),
+        )
+        cache = self._embedding_cache
+        if (
+            cache is not None
+            and cache[2] == autocast
+            and all(
+                a.device == p.device and a.dtype == p.dtype and torch.equal(a, p)
+                for a, p in zip(cache[0], params)
+            )
+        ):
+            return cache[1]
+        # The key is a copy of the parameters themselves (111k numbers): an optimizer step, load_state_dict or a
+        # .data write all change them, whatever the version counters say (fused optimizers do not bump them).
+        table = self.embedding(self.embed_coords)
+        self._embedding_cache = ([p.clone() for p in params], table, autocast)
+        return table
+
+    def sample_points(self, feats: Tensor, idx: Tensor | None) -> Tensor:
+        """(B, C, h, w) features, (B, N) flat pillar indices (None = all) → (B, N, H, C) bilinear samples.
+
+        Only the selected pillars' lattice points are sampled (grid (B, N·H, 1, 2)), so the cost scales with N.
+        """
+        b, c = feats.shape[:2]
+        n_h = self.grid.num_heights
+        if idx is None:
+            n = self.num_cells
+            uv = self.lattice_uv.reshape(1, n * n_h, 1, 2).expand(b, -1, -1, -1)
+        else:
+            n = idx.shape[1]
+            uv = self.lattice_uv[idx].reshape(b, n * n_h, 1, 2)
+        pts = F.grid_sample(
+            feats, uv.to(feats.dtype), mode="bilinear", padding_mode="zeros", align_corners=False
+        )
+        return pts.reshape(b, c, n, n_h).permute(0, 2, 3, 1)
+
+    def pillar_features(self, feats: Tensor, idx: Tensor | None) -> Tensor:
+        """(B, C, h, w) features, (B, N) flat pillar indices (None = all) → (B, N, out_channels) pillar vectors."""
+        pts = self.sample_points(feats, idx)  # (B, N, H, C)
+        b, n, n_h, c = pts.shape
+        if self.embedding is not None:
+            emb = self._dense_embedding() if idx is None else self.embedding(self.embed_coords[idx])
+            pts = pts + emb.to(pts.dtype)
+        # Channel-major then height, as the reference's (C·H) rearrangement (§3.4.4).
+        return self.height_mlp(pts.transpose(2, 3).reshape(b, n, c * n_h))
+
+    def _heads(self, y: SparseMap) -> dict[str, Tensor]:
+        """SparseHeads on the U-Net output; below the density threshold its weights run on the site list."""
+        layout = y.layout
+        mode = self.conv_mode
+        if mode == "auto":
+            mode = "dense" if layout.occupancy >= self.dense_threshold else "gather"
+        if mode == "dense":
+            return self.heads(y.dense(), layout.mask())
+        # Same computation as SparseHeads.forward (SubM 3×3, per-site LayerNorm, ReLU, 1×1), on active sites only;
+        # tests/models/test_coarse_fine.py checks the two agree.
+        out = {}
+        for name, head in self.heads.heads.items():
+            h = submanifold_conv2d(y, head.conv.weight, None, mode="gather")
+            h = F.relu(F.layer_norm(h.features, (h.channels,), eps=head.eps))
+            h = F.linear(h, head.proj.weight.flatten(1), head.proj.bias)
+            if name == "center":
+                h = torch.sigmoid(h)  # densified afterwards, so unsampled cells stay 0 as in SparseHeads
+            out[name] = SparseMap(h, layout).dense()
+        return out
+
+    def _pass(self, feats: Tensor, idx: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
+        b = feats.shape[0]
+        pillars = self.pillar_features(feats, idx)  # (B, N, 128)
+        layout = self._layout(self._all_pillars(b, feats.device) if idx is None else idx)
+        y = self.unet(SparseMap(pillars.reshape(-1, pillars.shape[-1]), layout))
+        return self._heads(y), layout.mask()
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, feats: Tensor) -> dict[str, Tensor]:
+        """(B, C, h, w) stride-8 features → dict(seg logits, center in [0, 1], offset px, mask) on the BEV grid."""
+        if feats.dim() != 4 or feats.shape[1] != self.in_channels:
+            raise ValueError(
+                f"CoarseFineSampler expects features (B, {self.in_channels}, h, w), got {tuple(feats.shape)}"
+            )
+        if not self.training:
+            out, mask = self._pass(feats, None)
+            return {**out, "mask": mask}
+        coarse, coarse_mask = self._pass(feats, self.coarse_indices(feats.shape[0], feats.device))
+        if self.n_fine == 0:
+            return {**coarse, "mask": coarse_mask}
+        with torch.no_grad():
+            score = torch.sigmoid(coarse["seg"]) * coarse_mask
+            fine_idx = self.select_fine(score)
+        fine, fine_mask = self._pass(feats, fine_idx)
+        # Average where both passes sampled a cell (seg logits, post-sigmoid centerness, offsets), §3.9.
+        count = (coarse_mask.to(coarse["seg"].dtype) + fine_mask.to(coarse["seg"].dtype)).clamp_min(1.0)
+        out = {k: (coarse[k] + fine[k]) / count for k in OUTPUT_KEYS}
+        return {**out, "mask": coarse_mask | fine_mask}
