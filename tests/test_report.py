@@ -1,0 +1,494 @@
+"""The IoU-per-range report: reading runs and trials, Table II/III aggregation, the page, the CLI, a real browser."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import report_fixtures as fx
+from bev360 import report as R
+
+
+def _run(tmp: Path, **fields) -> dict:
+    """A minimal valid metrics record, as collect_runs returns it."""
+    base = {
+        "iou_100": 0.3,
+        "iou_50": 0.4,
+        "iou_20": 0.5,
+        "params_m": 8.4,
+        "sampler": "dense",
+        "backbone": "r18",
+    }
+    base.update(fields)
+    return base
+
+
+def _write(path: Path, payload) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(payload if isinstance(payload, str) else json.dumps(payload))
+    return path
+
+
+# ------------------------------------------------------------------------------------------- collecting
+
+
+def test_collect_runs_reads_every_valid_file_and_lists_bad_ones(tmp_path):
+    fake = fx.write_runs(tmp_path / "logs")
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning) as caught:
+        runs = R.collect_runs(tmp_path / "logs", issues)
+    assert sorted(r["source"] for r in runs) == sorted(str(p) for p in fake.valid)
+    assert {i["path"] for i in issues} == {str(p) for p in fake.bad}
+    for issue in issues:
+        assert fake.bad[Path(issue["path"])].split()[-1] in issue["reason"]
+        assert issue["kind"] == "skipped"
+    # Each warning names its file, so a log alone says what to fix.
+    assert {str(w.message).split(": ")[0] for w in caught} == {str(p) for p in fake.bad}
+    by_source = {r["source"]: r for r in runs}
+    for path, written in zip(fake.valid, fake.metrics):
+        got = by_source[str(path)]
+        for key in ("iou_100", "iou_50", "iou_20", "gamma", "seed", "sampler", "backbone"):
+            assert got[key] == written[key]
+
+
+def test_relative_and_absolute_pictures_are_resolved(tmp_path):
+    fake = fx.write_runs(tmp_path, bad=False, pictures=2)
+    runs = {r["source"]: r for r in R.collect_runs(tmp_path)}
+    for path in fake.valid[:2]:
+        assert runs[str(path)]["bev_picture"] == str((path.parent / "bev_val.png").resolve())
+    assert all(runs[str(p)]["bev_picture"] is None for p in fake.valid[2:])
+
+
+def test_collect_runs_takes_files_and_rejects_missing_paths(tmp_path):
+    f = _write(tmp_path / "one" / "metrics.json", _run(tmp_path))
+    runs = R.collect_runs([f, tmp_path / "one"])  # the same file twice counts once
+    assert len(runs) == 1
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        R.collect_runs(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize(
+    ("fields", "key"),
+    [
+        ({"iou_100": True}, "iou_100"),
+        ({"iou_50": 1.5}, "iou_50"),
+        ({"iou_20": float("nan")}, "iou_20"),
+        ({"gamma": "2"}, "gamma"),
+        ({"gamma": -1.0}, "gamma"),
+        ({"params_m": 0.0}, "params_m"),
+        ({"seed": 1.5}, "seed"),
+        ({"sampler": 3}, "sampler"),
+        ({"iou_100": None, "iou_50": None, "iou_20": None}, "iou_100"),
+    ],
+)
+def test_invalid_values_skip_the_file_naming_the_key(tmp_path, fields, key):
+    f = _write(tmp_path / "run" / "metrics.json", json.dumps(_run(tmp_path, **fields)))  # NaN → bare NaN
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning, match=re.escape(str(f))):
+        assert R.collect_runs(tmp_path, issues) == []
+    assert key in issues[0]["reason"]
+
+
+def test_optional_keys_may_be_missing(tmp_path):
+    _write(tmp_path / "r" / "metrics.json", {"iou_100": 0.25, "seed": 3.0})
+    (run,) = R.collect_runs(tmp_path)
+    assert run["seed"] == 3 and isinstance(run["seed"], int)
+    assert run.get("eff_score") is None  # no params_m: nothing to divide by
+    table = R.gamma_table([run])
+    assert table.gammas == ["?"]
+    cell = table.cell("?", table.configs[0], "iou_100")
+    assert cell is not None and cell.mean == 0.25 and table.cell("?", table.configs[0], "iou_50") is None
+    assert R.efficiency_table([run])[0]["eff_score"] is None
+    page = R.render_html([run], [], tmp_path / "out.html").read_text()
+    assert 'data-gamma="?"' in page
+
+
+def test_train_entry_point_summary_shape_is_read(tmp_path):
+    # What bev360.train writes: nested per-stage dicts, output_dir instead of run_dir, extra provenance keys.
+    summary = _run(
+        tmp_path, stage="val", gamma=2.0, seed=7, steps=50, compat="clean", experiment="quickstart"
+    )
+    summary.update(
+        val={"iou_100": 0.3, "loss": 1.2},
+        test={},
+        output_dir=str(tmp_path / "run"),
+        checkpoint=None,
+        neck="AGPNeck",
+    )
+    f = _write(tmp_path / "run" / "metrics.json", summary)
+    (run,) = R.collect_runs(tmp_path)
+    assert run["run_dir"] == str(f.parent) and run["val"] == {"iou_100": 0.3, "loss": 1.2}
+    assert R.gamma_table([run]).gammas == [2.0]
+
+
+def test_eff_score_is_filled_in_and_a_wrong_one_corrected(tmp_path):
+    from bev360.metrics import eff_score
+
+    _write(tmp_path / "a" / "metrics.json", _run(tmp_path, eff_score=None))
+    _write(tmp_path / "b" / "metrics.json", _run(tmp_path, iou_100=0.4, eff_score=99.0))
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning, match="eff_score"):
+        a, b = R.collect_runs(tmp_path, issues)
+    assert a["eff_score"] == pytest.approx(eff_score(0.3, 8.4))
+    assert b["eff_score"] == pytest.approx(eff_score(0.4, 8.4))
+    assert [i["kind"] for i in issues] == ["corrected"]
+    for iou, params in ((0.0, 1.0), (0.326, 8.40), (1.0, 42.05)):
+        assert R.efficiency(iou, params) == pytest.approx(eff_score(iou, params))
+
+
+# --------------------------------------------------------------------------------------------- tables
+
+
+def test_gamma_table_mean_and_std_over_seeds():
+    runs = [
+        _run(None, gamma=1.0, seed=0, iou_100=0.30, iou_50=0.41),
+        _run(None, gamma=1.0, seed=1, iou_100=0.34, iou_50=0.45),
+        _run(None, gamma=1.0, seed=2, iou_100=0.35, iou_50=0.40),
+        _run(None, gamma=2.0, seed=0, iou_100=0.31),
+        _run(None, gamma=0.0, seed=0, iou_100=0.20),
+        _run(None, loss="bce", gamma=2.0, seed=0, iou_100=0.28),
+    ]
+    table = R.gamma_table(runs)
+    assert table.gammas == [0.0, 1.0, 2.0, "bce"]  # BCE's γ is meaningless: its own row
+    (config,) = table.configs
+    cell = table.cell(1.0, config, "iou_100")
+    assert cell.n == 3
+    assert cell.mean == pytest.approx(statistics.fmean([0.30, 0.34, 0.35]))
+    assert cell.std == pytest.approx(statistics.stdev([0.30, 0.34, 0.35]))
+    assert table.cell(2.0, config, "iou_100").std is None
+    assert table.cell("bce", config, "iou_100").mean == pytest.approx(0.28)
+    assert table.seeds[(1.0, config)] == [0, 1, 2]
+    rows = table.rows()
+    assert [r["γ"] for r in rows] == ["0", "1", "2", "bce"]
+    assert rows[1]["dense · r18 IoU_50"]["mean"] == pytest.approx(statistics.fmean([0.41, 0.45, 0.40]))
+    text = table.to_text()
+    assert f"{100 * cell.mean:.2f} ± {100 * cell.std:.2f} (n=3)" in text
+    assert [line.split()[0] for line in text.splitlines()[2:]] == ["0", "1", "2", "bce"]
+
+
+def test_gamma_table_splits_only_on_fields_that_vary_within_a_model():
+    runs = [
+        _run(None, sampler="dense", experiment="paper_dense", stage="val", gamma=1.0),
+        _run(None, sampler="coarse_fine", experiment="paper_cf", stage="val", gamma=1.0),
+        _run(None, sampler="coarse_fine", experiment="paper_cf", stage="test", gamma=1.0, iou_100=0.9),
+        _run(None, sampler="coarse_fine", experiment="paper_cf", stage=None, gamma=1.0, iou_100=0.1),
+    ]
+    table = R.gamma_table(runs)
+    # The experiment follows the sampler (no split); val and test numbers must never be averaged together.
+    assert sorted(table.config_labels.values()) == [
+        "coarse_fine · r18 · ?",
+        "coarse_fine · r18 · test",
+        "coarse_fine · r18 · val",
+        "dense · r18 · val",
+    ]
+    test_cfg = next(c for c, label in table.config_labels.items() if label.endswith("test"))
+    assert table.cell(1.0, test_cfg, "iou_100").mean == pytest.approx(0.9)
+
+
+def test_efficiency_table_and_best_runs():
+    runs = [
+        _run(None, sampler="dense", params_m=42.0, gamma=g, seed=s, iou_100=iou)
+        for g, s, iou in ((0.0, 0, 0.30), (1.0, 0, 0.40), (1.0, 1, 0.38), (2.0, 0, 0.35))
+    ] + [_run(None, sampler="cf", params_m=8.4, gamma=2.0, seed=0, iou_100=0.33)]
+    rows = {r["config"]: r for r in R.efficiency_table(runs)}
+    assert rows["dense · r18"]["best_gamma"] == "1"
+    assert rows["dense · r18"]["iou_100"].mean == pytest.approx(0.39)
+    assert rows["dense · r18"]["eff_score"] == pytest.approx(100 * 0.39 / 42.0)
+    assert rows["cf · r18"]["eff_score"] == pytest.approx(100 * 0.33 / 8.4)
+    assert rows["dense · r18"]["runs"] == 4
+    assert [r["iou_100"] for r in R.best_runs(runs, 3)] == [0.40, 0.38, 0.35]
+
+
+def test_nice_ticks_cover_the_range_with_round_steps():
+    for lo, hi in ((-0.3, 5.3), (21.1, 41.6), (0.0, 44.6), (0.001, 0.0042)):
+        ticks = R._nice_ticks(lo, hi)
+        assert lo <= ticks[0] and ticks[-1] <= hi and 3 <= len(ticks) <= 8
+        steps = np.diff(ticks)
+        assert np.allclose(steps, steps[0])
+        mantissa = steps[0] / 10 ** math.floor(math.log10(steps[0]))
+        assert any(math.isclose(mantissa, m) for m in (1, 2, 2.5, 5))
+
+
+# --------------------------------------------------------------------------------------------- Optuna
+
+
+def test_collect_trials_reads_complete_trials_and_counts_the_others(tmp_path):
+    url = fx.write_study(tmp_path / "gamma.db", gammas=(0.5, 3.0), n_failed=2, n_pruned=1)
+    issues: list[dict] = []
+    trials, (summary,) = R.collect_studies(url, None, issues)
+    assert [(i["kind"], i["reason"]) for i in issues] == [
+        ("failed trial", "RuntimeError: CUDA out of memory (trial 0)"),
+        ("failed trial", "no error recorded"),
+    ]
+    assert [t["gamma"] for t in trials] == [0.5, 3.0]  # from the param `model.loss.gamma`
+    assert all(t["origin"] == "trial" and t["sampler"] == "coarse_fine" for t in trials)
+    assert all(t["eff_score"] == pytest.approx(100 * t["iou_100"] / t["params_m"]) for t in trials)
+    assert summary["states"]["COMPLETE"] == 2 and summary["states"]["FAIL"] == 2
+    assert summary["states"]["PRUNED"] == 1 and summary["n_trials"] == 5
+    assert R.collect_trials(tmp_path / "gamma.db", "gamma") == trials  # a plain path means SQLite
+
+
+def test_journal_storage_of_multi_worker_sweeps_is_read(tmp_path):
+    journal = tmp_path / "gamma.journal"
+    url = fx.write_study(tmp_path / "unused.db", storage=f"journal:{journal}", gammas=(1.0, 2.0))
+    assert [t["gamma"] for t in R.collect_trials(url, "gamma")] == [1.0, 2.0]
+    with pytest.raises(FileNotFoundError, match="other.journal"):
+        R.collect_trials(f"journal:{tmp_path / 'other.journal'}")
+
+
+def test_trial_and_its_run_folder_count_once(tmp_path):
+    run_dir = tmp_path / "logs" / "trial_0"
+    _write(run_dir / "metrics.json", _run(tmp_path, sampler="dense", backbone="resnet101", steps=123))
+    # write_study points trial i at <db folder>/trial_<i>, so the study goes next to the run folder.
+    url = fx.write_study(tmp_path / "logs" / "s.db", name="g2", gammas=(0.5,), n_failed=0, n_pruned=0)
+    (trial,) = R.collect_trials(url, "g2")
+    assert trial["run_dir"] == str(run_dir)
+    # The run's own metrics fill the gaps; the trial's user attrs win where both have a value.
+    assert trial["steps"] == 123 and trial["gamma"] == 0.5
+    assert trial["backbone"] == "efficientnet_b4" and trial["iou_50"] != 0.4
+    runs = R.collect_runs(tmp_path / "logs")
+    assert len(R.unique_records(runs, [trial])) == 1
+
+
+def test_storage_errors_are_clear_and_create_nothing(tmp_path):
+    missing = tmp_path / "nope.db"
+    with pytest.raises(FileNotFoundError, match="nope.db"):
+        R.collect_trials(f"sqlite:///{missing}")
+    with pytest.raises(FileNotFoundError, match="nope.db"):
+        R.collect_trials(missing)
+    assert not missing.exists()
+    url = fx.write_study(tmp_path / "s.db", name="alpha", gammas=(1.0,))
+    with pytest.raises(KeyError, match="alpha"):
+        R.collect_trials(url, "beta")
+    assert R.redact("postgresql://bev:secret@db:5432/optuna") == "postgresql://bev:***@db:5432/optuna"
+    assert R.redact(url) == url
+
+
+# ----------------------------------------------------------------------------------------------- page
+
+
+def _data_uris(page: str) -> list[bytes]:
+    return [base64.b64decode(m) for m in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)]
+
+
+def test_render_html_is_self_contained(tmp_path):
+    fake = fx.write_runs(tmp_path / "logs", pictures=3)
+    url = fx.write_study(tmp_path / "s.db")
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning):
+        runs = R.collect_runs(tmp_path / "logs", issues)
+    trials, studies = R.collect_studies(url, None, issues)
+    page = R.render_html(
+        runs, trials, tmp_path / "r" / "index.html", studies=studies, issues=issues
+    ).read_text()
+    # Offline: nothing fetched (the only URL is the SVG namespace, an identifier, not a request).
+    assert not re.search(r'(src|href)="(?!data:)', page)
+    assert "<link" not in page and "<script src" not in page
+    pictures = _data_uris(page)
+    assert len(pictures) == 3
+    for png in pictures:
+        img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (R.PICTURE_MAX_SIDE, R.PICTURE_MAX_SIDE, 3)  # 400 px written, downscaled
+    for g in sorted({m["gamma"] for m in fake.metrics} | {t["gamma"] for t in trials}):
+        assert f'<tr data-gamma="{g:g}">' in page
+    for bad in fake.bad:
+        assert str(bad) in page
+    assert 'data-count="skipped">3<' in page and 'data-count="trials">4<' in page
+    assert page.count('<svg class="plot"') == 4
+
+
+def test_render_html_without_runs_and_with_a_broken_picture(tmp_path):
+    empty = R.render_html([], [], tmp_path / "empty.html").read_text()
+    assert "No runs found" in empty and 'data-count="runs">0<' in empty
+    broken = _write(tmp_path / "run" / "bev.png", "not a png")
+    _write(tmp_path / "run" / "metrics.json", _run(tmp_path, bev_picture="bev.png"))
+    _write(tmp_path / "run2" / "metrics.json", _run(tmp_path, bev_picture="gone.png"))
+    runs = R.collect_runs(tmp_path)
+    with pytest.warns(R.ReportWarning, match="bev.png"):
+        page = R.render_html(runs, [], tmp_path / "page.html").read_text()
+    assert _data_uris(page) == []
+    assert str(broken.resolve()) in page and "gone.png not found" in page
+
+
+def test_cli_writes_the_report(tmp_path, monkeypatch, capsys):
+    fx.write_runs(tmp_path / "logs", bad=False, pictures=1)
+    (tmp_path / "logs" / "optuna").mkdir()
+    fx.write_study(tmp_path / "logs" / "optuna" / "gamma.db", name="gamma")
+    monkeypatch.chdir(tmp_path)
+    # Default runs folder and default storage logs/optuna/<study>.db.
+    assert R.main(["--study", "gamma", "--out", "reports/index.html"]) == 0
+    assert "20 runs, 4 trials, 0 skipped" in capsys.readouterr().out
+    page = (tmp_path / "reports" / "index.html").read_text()
+    assert "optuna:gamma/trial 0" in page
+    with pytest.raises(SystemExit) as exit_info:
+        R.main(
+            ["--study", "a", "--study", "b", "--storage", "x.db", "--storage", "y.db", "--storage", "z.db"]
+        )
+    assert exit_info.value.code == 2
+    with pytest.raises(SystemExit):
+        R.main(["--study", "missing"])
+    assert "logs/optuna/missing.db" in capsys.readouterr().err
+
+
+def test_module_runs_as_a_script(tmp_path):
+    fx.write_runs(tmp_path / "logs", gammas=(1.0,), seeds=(0,), bad=False, pictures=0)
+    out = tmp_path / "index.html"
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.report", str(tmp_path / "logs"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert out.is_file() and "2 runs" in proc.stdout
+
+
+# -------------------------------------------------------------------------------------- real browser
+
+CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+# A hook injected ahead of the page's own script: uncaught errors and console.error land on <html>, where
+# --dump-dom can read them (no DevTools client needed).
+ERROR_HOOK = """<script>(function () {
+  var errors = [];
+  function keep(msg) { errors.push(String(msg));
+    document.documentElement.setAttribute('data-js-errors', JSON.stringify(errors)); }
+  window.addEventListener('error', function (e) { keep(e.message || 'resource failed to load'); }, true);
+  window.addEventListener('unhandledrejection', function (e) { keep(e.reason); });
+  var original = console.error;
+  console.error = function () { keep(Array.prototype.join.call(arguments, ' ')); original.apply(console, arguments); };
+})();</script>"""
+
+
+def _chromium() -> str:
+    for name in CHROMIUM_NAMES:
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.skip(
+        "no Chromium on PATH (tried chromium, chromium-browser, google-chrome): apt-get install -y chromium"
+    )
+
+
+def _browse(page: Path, tmp: Path, *extra: str) -> subprocess.CompletedProcess:
+    """Open ``page`` in headless Chromium with the given mode flags (--dump-dom, --screenshot=...)."""
+    hooked = tmp / f"hooked_{page.name}"
+    hooked.write_text(page.read_text().replace("<head>", "<head>" + ERROR_HOOK, 1))
+    profile = tmp / f"profile{len(list(tmp.glob('profile*')))}"
+    cmd = [
+        _chromium(),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--enable-logging=stderr",
+        "--v=0",
+        f"--user-data-dir={profile}",
+        "--window-size=1400,2000",
+        *extra,
+        hooked.as_uri(),
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+class _DomSummary(HTMLParser):
+    """What the browser test checks in the rendered DOM."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.attrs: dict[str, dict] = {}
+        self.plots: dict[str, list[dict]] = {}
+        self.gamma_rows: list[str] = []
+        self.images: list[str] = []
+        self._plot: str | None = None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag in ("html", "body"):
+            self.attrs[tag] = a
+        elif tag == "svg" and "data-plot" in a:
+            self._plot = a["data-plot"]
+            self.plots[self._plot] = []
+        elif tag == "circle" and self._plot and "pt" in a.get("class", ""):
+            self.plots[self._plot].append(a)
+        elif tag == "tr" and "data-gamma" in a:
+            self.gamma_rows.append(a["data-gamma"])
+        elif tag == "img":
+            self.images.append(a.get("src", ""))
+
+    def handle_endtag(self, tag):
+        if tag == "svg":
+            self._plot = None
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    fake = fx.write_runs(tmp / "logs", pictures=3)
+    url = fx.write_study(tmp / "s.db", gammas=(0.25, 3.0))
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning):
+        runs = R.collect_runs(tmp / "logs", issues)
+    trials, studies = R.collect_studies(url, None, issues)
+    page = R.render_html(runs, trials, tmp / "index.html", studies=studies, issues=issues)
+    return tmp, page, fake, trials
+
+
+def test_browser_harness_catches_script_errors(tmp_path):
+    page = _write(
+        tmp_path / "bad.html", "<html><head></head><body><script>console.error('boom');nope();</script>"
+    )
+    proc = _browse(page, tmp_path, "--dump-dom")
+    dom = _DomSummary()
+    dom.feed(proc.stdout)
+    errors = json.loads(dom.attrs["html"]["data-js-errors"])
+    assert "boom" in errors and any("nope" in e for e in errors)
+
+
+def test_report_renders_in_chromium(rendered):
+    tmp, page, fake, trials = rendered
+    proc = _browse(page, tmp, "--dump-dom")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    dom = _DomSummary()
+    dom.feed(proc.stdout)
+    assert "data-js-errors" not in dom.attrs["html"], dom.attrs["html"].get("data-js-errors")
+    assert "Uncaught" not in proc.stderr
+    assert dom.attrs["body"].get("data-ready") == "1"  # the page's own script ran to the end
+    gammas = sorted({m["gamma"] for m in fake.metrics} | {t["gamma"] for t in trials})
+    assert dom.gamma_rows == [f"{g:g}" for g in gammas]
+    # One point per (configuration, γ) with runs; the trials' γ values only exist for coarse_fine.
+    n_points = 2 * len(fx.GAMMAS) + len({t["gamma"] for t in trials} - set(fx.GAMMAS))
+    for key in R.IOU_KEYS:
+        points = dom.plots[f"gamma-{key}"]
+        assert len(points) == n_points
+        assert all(0.0 <= float(p["data-iou"]) <= 1.0 for p in points)
+    assert len(dom.plots["efficiency"]) == len(fake.metrics) + len(trials)
+    assert len([src for src in dom.images if src.startswith("data:image/png;base64,")]) == 3
+
+
+def test_report_screenshot_is_readable(rendered):
+    tmp, page, _, _ = rendered
+    shot = tmp / "report.png"
+    proc = _browse(page, tmp, f"--screenshot={shot}")
+    assert proc.returncode == 0 and shot.is_file(), proc.stderr[-2000:]
+    img = cv2.imread(str(shot), cv2.IMREAD_COLOR)
+    assert img.shape == (2000, 1400, 3)
+    # The plots were painted: the first series colour (#0072B2, BGR 178,114,0) covers a visible area.
+    blue = np.all(np.abs(img.astype(int) - (178, 114, 0)) <= 12, axis=-1)
+    assert blue.sum() > 200
+    assert img.std() > 20  # not a blank or error page
