@@ -1,0 +1,142 @@
+"""``python -m bev360.data``: generate (synth), check (verify), look at (show) and fetch (download) datasets.
+
+Exit codes: 0 success, 1 a problem with the data or its files (the message says which file and the fix),
+2 bad command-line usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+from bev360.data import layout as L
+from bev360.data.errors import DatasetDownloadError, DatasetLayoutError
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from bev360.data import synthetic
+
+    if args.if_missing and synthetic.is_complete(args.out, args.frames):
+        print(f"{args.out}: complete synthetic set of {args.frames} frames already present; nothing to do")
+        return 0
+    start = time.monotonic()
+    root = synthetic.generate(
+        args.out,
+        args.frames,
+        seed=args.seed,
+        lidar=args.lidar,
+        val_fraction=args.val_fraction,
+        image_size=(args.height, 2 * args.height),
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    print(f"{root}: {args.frames} synthetic frames ready ({time.monotonic() - start:.1f} s)")
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from bev360.data.verify import verify
+
+    report = verify(args.root, args.version, check_md5=not args.no_md5)
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from bev360.data.dataset import Dur360BEVDataset
+    from bev360.viz import save_png, show_sample
+
+    dataset = Dur360BEVDataset(
+        args.root, split=args.split, version=args.version, target_mode=args.target_mode
+    )
+    if not -len(dataset) <= args.index < len(dataset):
+        print(f"error: --index {args.index} is out of range: the {args.split!r} split of {args.root} has "
+              f"{len(dataset)} frames", file=sys.stderr)  # fmt: skip
+        return 1
+    item = dataset[args.index]
+    labels = L.read_labels(dataset.layout.label_path(item["stem"]))
+    picture = show_sample(item, labels=labels)
+    path = save_png(args.out, picture)
+    print(
+        f"{path}: frame {item['stem']} ({len(labels)} labelled objects), {picture.shape[1]}×{picture.shape[0]} px"
+    )
+    return 0
+
+
+def _cmd_download(args: argparse.Namespace) -> int:
+    from bev360.data.download import download
+    from bev360.data.verify import verify
+
+    version = args.version or args.version_pos or "initial"
+    root = download(version, args.out, token=args.token)
+    report = verify(root, version)
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m bev360.data``."""
+    from bev360.data.synthetic import DEFAULT_FRAMES, DEFAULT_ROOT
+
+    parser = argparse.ArgumentParser(prog="python -m bev360.data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("synth", help="generate (or finish) a synthetic set in the Dur360BEV layout")
+    p.add_argument("--out", default=DEFAULT_ROOT, help=f"dataset root to write (default {DEFAULT_ROOT})")
+    p.add_argument(
+        "--frames", type=int, default=DEFAULT_FRAMES, help=f"number of frames (default {DEFAULT_FRAMES})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="scene seed; same seed, same bytes (default 0)")
+    p.add_argument("--lidar", action="store_true", help="also ray-cast OS1-128 sweeps into ouster_points/")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="size of the held-out block (default 0.1)")
+    p.add_argument("--height", type=int, default=640, help="frame height H (width 2H; default 640)")
+    p.add_argument(
+        "--if-missing", action="store_true", help="do nothing when a complete set is already there"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("verify", help="check layout, frame counts, timestamps, split and md5 sums")
+    p.add_argument("root", help="dataset root")
+    p.add_argument("--version", default="initial", choices=L.VERSIONS)
+    p.add_argument("--no-md5", action="store_true", help="skip the md5 check (fast)")
+    p.set_defaults(func=_cmd_verify)
+
+    p = sub.add_parser("show", help="write a PNG: frame with projected 3D boxes beside its BEV targets")
+    p.add_argument("root", help="dataset root")
+    p.add_argument("--index", type=int, default=0, help="item index within --split (default 0)")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--split", default="all", choices=("train", "val", "all"))
+    p.add_argument("--version", default="initial", choices=L.VERSIONS)
+    p.add_argument("--target-mode", default="legacy", choices=("legacy", "exact"))
+    p.set_defaults(func=_cmd_show)
+
+    p = sub.add_parser("download", help="download a release from Hugging Face, then verify it")
+    p.add_argument("version_pos", nargs="?", choices=L.VERSIONS, metavar="VERSION", help="same as --version")
+    p.add_argument(
+        "--version", choices=L.VERSIONS, default=None, help="initial (default), extended or complete"
+    )
+    p.add_argument("--out", required=True, help="folder to download and extract into")
+    p.add_argument("--token", default=None, help="Hugging Face token (default: HF_TOKEN or the cached login)")
+    p.set_defaults(func=_cmd_download)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one subcommand; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (DatasetLayoutError, DatasetDownloadError, ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\ninterrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

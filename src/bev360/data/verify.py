@@ -1,0 +1,216 @@
+"""Full check of a dataset root: layout, frames per modality, timestamp counts, split, md5 sums.
+
+Unlike ``layout.check_layout`` (which stops at the first problem, for the dataset constructor), this
+collects every problem it finds and a summary table, for ``python -m bev360.data verify``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bev360.data import layout as L
+from bev360.data.errors import DatasetLayoutError
+
+__all__ = ["VerifyReport", "verify"]
+
+_SHOW = 3  # example file names quoted per problem
+
+
+@dataclass
+class VerifyReport:
+    """What ``verify`` found: one table row per modality, split and md5 summaries, and the problems."""
+
+    root: Path
+    version: str
+    rows: list[tuple[str, str, str, str, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when no problem was found."""
+        return not self.problems
+
+    def format(self) -> str:
+        """Human-readable summary table, notes and problems."""
+        head = ("modality", "frames", "timestamps", "dataformat", "missing")
+        widths = [max(len(r[i]) for r in [head, *self.rows]) for i in range(len(head))]
+
+        def line(r: tuple[str, ...]) -> str:
+            return "  ".join(
+                c.ljust(wd) if i == 0 else c.rjust(wd) for i, (c, wd) in enumerate(zip(r, widths))
+            )
+
+        out = [
+            f"dataset {self.root} (version {self.version!r})",
+            line(head),
+            line(tuple("-" * w for w in widths)),
+        ]
+        out += [line(r) for r in self.rows]
+        out += self.notes
+        if self.problems:
+            out.append(f"FAILED: {len(self.problems)} problem(s)")
+            out += [f"  - {p}" for p in self.problems]
+        else:
+            out.append("OK")
+        return "\n".join(out)
+
+
+def _frame_names(folder: Path, modality: str, prefix: str | None) -> set[str]:
+    ext = L.EXTENSIONS[modality]
+    n = L.STEM_DIGITS + len(ext)
+    return {
+        name[: L.STEM_DIGITS]
+        for name in os.listdir(folder)
+        if name.endswith(ext) and len(name) == n and (prefix is None or name.startswith(prefix))
+    }
+
+
+def _examples(items: list[str]) -> str:
+    more = f" (+{len(items) - _SHOW} more)" if len(items) > _SHOW else ""
+    return ", ".join(items[:_SHOW]) + more
+
+
+def _check_modalities(layout: L.Layout, report: VerifyReport, prefix: str | None) -> list[str]:
+    """Table rows and per-modality problems; returns the image stems (sorted)."""
+    image_dir = layout.data_dir("image")
+    stems = sorted(_frame_names(image_dir, "image", prefix)) if image_dir.is_dir() else []
+    if not image_dir.is_dir():
+        report.problems.append(f"missing folder {image_dir} (every dataset needs image/data/*.png)")
+    elif not stems:
+        report.problems.append(f"no frames of version {report.version!r} in {image_dir}")
+    counts: dict[str, int] = {}
+    for modality in L.MODALITIES:
+        mdir, data = layout.modality_dir(modality), layout.data_dir(modality)
+        optional = modality in ("ouster_points", "oxts")
+        if not mdir.is_dir():
+            if not optional:
+                report.problems.append(f"missing folder {data}")
+            report.rows.append((modality, "absent", "-", "-", "-"))
+            continue
+        names = _frame_names(data, modality, prefix) if data.is_dir() else set()
+        if not data.is_dir():
+            report.problems.append(f"missing folder {data}")
+        ts_path = layout.timestamps_path(modality)
+        if ts_path.is_file():
+            counts[modality] = len(L.read_timestamps(ts_path))
+            ts = str(counts[modality])
+        else:
+            ts = "MISSING"
+            report.problems.append(f"missing file {ts_path}")
+        if modality == "image":
+            fmt = "-"
+        elif layout.dataformat_path(modality).is_file():
+            fmt = "yes"
+        else:
+            fmt = "MISSING"
+            report.problems.append(f"missing file {layout.dataformat_path(modality)}")
+        missing = sorted(set(stems) - names)
+        extra = sorted(names - set(stems))
+        if missing and modality != "image":
+            ext = L.EXTENSIONS[modality]
+            report.problems.append(
+                f"{len(missing)} of {len(stems)} frames have no {modality} file: "
+                f"{_examples([str(data / (s + ext)) for s in missing])}"
+            )
+        if extra:
+            report.problems.append(
+                f"{len(extra)} {modality} files have no image/data/<stem>.png: {_examples(sorted(extra))}"
+            )
+        report.rows.append((modality, str(len(names)), ts, fmt, str(len(missing))))
+    if len(set(counts.values())) > 1:
+        listing = ", ".join(f"{m}: {n}" for m, n in counts.items())
+        report.problems.append(
+            f"timestamps.txt line counts disagree ({listing}); every present modality needs one line per frame"
+        )
+    elif counts and image_dir.is_dir():
+        # Timestamps cover every frame in the folder, whatever release the stems belong to (§1.2, §6.9).
+        n_ts, n_all = next(iter(counts.values())), len(_frame_names(image_dir, "image", None))
+        if n_ts != n_all:
+            report.problems.append(
+                f"timestamps.txt files list {n_ts} frames but {image_dir} holds {n_all} "
+                "(the reference takes its length from image/timestamps.txt)"
+            )
+    return stems
+
+
+def _check_split(layout: L.Layout, report: VerifyReport, n_frames: int) -> None:
+    path = layout.split_path(report.version)
+    if not path.is_file():
+        report.problems.append(f"missing split file {path}")
+        return
+    try:
+        split = L.read_split(path)
+    except DatasetLayoutError as err:
+        report.problems.append(str(err).splitlines()[0])
+        return
+    train, test = split["train_indices"], split["test_indices"]
+    if test.size == 0:
+        report.problems.append(f"{path}: test_indices (the held-out block) is empty")
+        return
+    contiguous = bool(np.array_equal(test, np.arange(test[0], test[-1] + 1)))
+    block = f"{int(test[0])}..{int(test[-1])}" if contiguous else "NOT contiguous"
+    union = np.union1d(train, test)
+    covers = union.size == n_frames and (n_frames == 0 or (union[0] == 0 and union[-1] == n_frames - 1))
+    report.notes.append(
+        f"split {path.name}: train {train.size}, val {test.size} (block {block}), "
+        f"{'covers' if covers else 'does NOT cover'} 0..{n_frames - 1}, no overlap"
+    )
+    if not contiguous:
+        report.problems.append(f"{path}: test_indices is not one contiguous block (the real split is, §1.7)")
+    if union.size and union[-1] >= n_frames:
+        report.problems.append(f"{path}: index {int(union[-1])} is out of range for {n_frames} frames")
+    elif not covers:
+        missing = np.setdiff1d(np.arange(n_frames), union)
+        report.problems.append(
+            f"{path}: {missing.size} frame positions are in neither split, e.g. {missing[:_SHOW].tolist()}"
+        )
+
+
+def _check_md5(layout: L.Layout, report: VerifyReport) -> None:
+    path = layout.md5_path()
+    if not path.is_file():
+        report.notes.append(f"md5: {path.name} absent, checksums skipped")
+        return
+    try:
+        listed = L.read_md5sums(path)
+        bad = L.check_md5sums(layout.root)
+    except DatasetLayoutError as err:
+        report.problems.append(str(err).splitlines()[0])
+        return
+    if bad:
+        report.problems.append(
+            f"{len(bad)} of {len(listed)} files in {path.name} are missing or changed: {_examples(bad)}"
+        )
+    else:
+        report.notes.append(f"md5: {len(listed)} files checked, all match")
+
+
+def verify(root: str | Path, version: str = "initial", check_md5: bool = True) -> VerifyReport:
+    """Check a dataset root completely and return a report (``report.ok``, ``report.format()``)."""
+    layout = L.Layout(Path(root))
+    report = VerifyReport(layout.root, version)
+    prefix = L.version_prefix(version)
+    if not layout.root.is_dir():
+        report.problems.append(f"dataset root {layout.root} does not exist or is not a folder")
+        return report
+    stems = _check_modalities(layout, report, prefix)
+    if stems:
+        _check_split(layout, report, len(stems))
+    if layout.data_dir("ouster_points").is_dir():
+        try:
+            L.read_os1(layout.os1_path())
+        except DatasetLayoutError as err:
+            report.problems.append(str(err).splitlines()[0])
+    if check_md5:
+        _check_md5(layout, report)
+    if not report.problems:  # the dataset constructor's own check must agree with ours
+        try:
+            L.check_layout(layout.root, version, require_lidar=layout.data_dir("ouster_points").is_dir())
+        except DatasetLayoutError as err:
+            report.problems.append(f"layout check: {err.problem}")
+    return report
