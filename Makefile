@@ -7,7 +7,7 @@ PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 TORCH_PIN := torch==2.14.1 torchvision==0.29.1
 DATA_DIR ?= data/synthetic
-FRAMES ?= 240
+FRAMES ?= 480
 SEED ?= 0
 PYTEST_ARGS ?=
 

@@ -1,5 +1,6 @@
 import os
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -350,3 +351,14 @@ def test_check_layout_no_frames_of_version(tmp_path):
     write_dataset(tmp_path, n_frames=3, val=(0, 1))
     with pytest.raises(DatasetLayoutError, match="no frames of version 'extended'"):
         L.check_layout(tmp_path, version="extended")
+
+
+def test_write_md5sums_with_relative_root(tmp_path, monkeypatch):
+    from bev360.data import layout as L
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "rel" / "set" / "image").mkdir(parents=True)
+    (tmp_path / "rel" / "set" / "image" / "a.txt").write_text("x")
+    md5 = L.write_md5sums(Path("rel/set"))
+    assert L.read_md5sums(md5) == {"image/a.txt": "9dd4e461268c8034f5c8564e155c67a6"}
+    assert L.check_md5sums(Path("rel/set")) == []

@@ -541,13 +541,13 @@ def file_md5(path: str | Path, chunk: int = 1 << 20) -> str:
 
 def write_md5sums(root: str | Path, files: Iterable[Path] | None = None) -> Path:
     """Write ``root/md5sums.txt`` (``md5sum`` format) for ``files`` or every file under root."""
-    root = Path(root)
+    root = Path(root).resolve()
     md5_path = Layout(root).md5_path()
     if files is None:
         files = [p for p in root.rglob("*") if p.is_file() and p != md5_path]
-    rels = sorted(
-        {(Path(p) if Path(p).is_absolute() else root / p).relative_to(root).as_posix() for p in files}
-    )
+    # Relative entries are relative to root; absolute ones (rglob's) must lie inside it.
+    files = [Path(p).resolve() if Path(p).is_absolute() else root / p for p in files]
+    rels = sorted({p.relative_to(root).as_posix() for p in files})
     md5_path.write_text("".join(f"{file_md5(root / rel)}  {rel}\n" for rel in rels), encoding="utf-8")
     return md5_path
 
