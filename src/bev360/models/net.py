@@ -1,0 +1,120 @@
+"""BEVNet: backbone → neck → sampler, assembled from modules or Hydra partials."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from bev360.geometry import BEVGrid, DualFisheyeCamera
+
+
+class BEVNet(nn.Module):
+    """Image (B, 3, H, W) in [0, 1] → dict(seg, center, offset, mask) on the BEV grid.
+
+    Args:
+        backbone: a module with ``channels = (C8, C16)`` returning [f8, f16] (or a Hydra config of one).
+        sampler: callable completed with ``in_channels=, grid=, camera=`` (a Hydra ``_partial_`` node), or a
+            ready module.
+        neck: callable completed with ``in_channels=backbone.channels``, a ready module, or None for the
+            sampler class's ``default_neck``.
+        grid, camera: BEV lattice and camera (defaults: the reference 200 × 200 grid and 203° camera).
+        rand_flip: the reference's random horizontal image flip, undone on the neck output (§2.5); None →
+            follow the sampler's ``rand_flip`` (on for the dense sampler under compat "paper"). Active in
+            train and eval, as the reference.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module | Mapping,
+        sampler: Callable[..., nn.Module] | nn.Module,
+        neck: Callable[..., nn.Module] | nn.Module | None = None,
+        grid: BEVGrid | None = None,
+        camera: DualFisheyeCamera | None = None,
+        rand_flip: bool | None = None,
+    ) -> None:
+        super().__init__()
+        self.grid = grid if grid is not None else BEVGrid()
+        self.camera = camera if camera is not None else DualFisheyeCamera()
+        if not isinstance(backbone, nn.Module):
+            backbone = _instantiate(backbone)
+        if not hasattr(backbone, "channels"):
+            raise TypeError(
+                f"BEVNet backbone {type(backbone).__name__} needs a `channels` (C8, C16) attribute"
+            )
+        self.backbone = backbone
+        channels = tuple(backbone.channels)
+        if neck is None:
+            neck = _sampler_class(sampler).default_neck(channels)
+        elif not isinstance(neck, nn.Module):
+            neck = neck(in_channels=channels)
+        self.neck = neck
+        if not hasattr(neck, "out_channels"):
+            raise TypeError(f"BEVNet neck {type(neck).__name__} needs an `out_channels` attribute")
+        if not isinstance(sampler, nn.Module):
+            sampler = sampler(in_channels=neck.out_channels, grid=self.grid, camera=self.camera)
+        self.sampler = sampler
+        self.rand_flip = bool(getattr(sampler, "rand_flip", False)) if rand_flip is None else bool(rand_flip)
+
+    def forward(self, image: Tensor) -> dict[str, Tensor]:
+        """(B, 3, H, W) in [0, 1], H and W divisible by 16 → dict(seg, center, offset, mask), each (B, ·, R, C)."""
+        flip = None
+        if self.rand_flip:
+            # Per-sample coin; the feature map is flipped back right after the neck, so geometry is unchanged.
+            flip = (torch.rand(image.shape[0], device=image.device) < 0.5).view(-1, 1, 1, 1)
+            image = torch.where(flip, image.flip(-1), image)
+        feats = self.neck(self.backbone(image))  # (B, 128, H/8, W/8)
+        if flip is not None:
+            feats = torch.where(flip, feats.flip(-1), feats)
+        return self.sampler(feats)
+
+    def param_breakdown(self) -> dict[str, int]:
+        """Parameter count per part: backbone, neck, sampler (decoder and heads included)."""
+        return {
+            name: sum(p.numel() for p in part.parameters())
+            for name, part in (("backbone", self.backbone), ("neck", self.neck), ("sampler", self.sampler))
+        }
+
+
+def build_net(
+    model_cfg: Any, grid: BEVGrid | Mapping | None, camera: DualFisheyeCamera | Mapping | None
+) -> BEVNet:
+    """Build a BEVNet from the Hydra ``model`` node (``backbone``, ``sampler`` partial, optional ``neck``)."""
+    for key in ("backbone", "sampler"):
+        if _get(model_cfg, key) is None:
+            raise KeyError(f"model config lacks `model.{key}`; pick one with `{key}=...` on the command line")
+    if grid is not None and not isinstance(grid, BEVGrid):
+        grid = _instantiate(grid)
+    if camera is not None and not isinstance(camera, DualFisheyeCamera):
+        camera = _instantiate(camera)
+    neck_cfg = _get(model_cfg, "neck")
+    return BEVNet(
+        backbone=_instantiate(_get(model_cfg, "backbone")),
+        sampler=_instantiate(_get(model_cfg, "sampler")),
+        neck=None if neck_cfg is None else _instantiate(neck_cfg),
+        grid=grid,
+        camera=camera,
+    )
+
+
+def _get(cfg: Any, key: str) -> Any:
+    return cfg.get(key) if hasattr(cfg, "get") else getattr(cfg, key, None)
+
+
+def _instantiate(cfg: Any) -> Any:
+    from hydra.utils import instantiate
+
+    return instantiate(cfg)
+
+
+def _sampler_class(sampler: Any) -> type:
+    """The class behind a sampler partial (``functools.partial.func``) or the callable itself."""
+    cls = sampler.func if isinstance(sampler, functools.partial) else sampler
+    if not hasattr(cls, "default_neck"):
+        raise TypeError(
+            f"sampler {cls!r} has no `default_neck`; pass neck= explicitly (e.g. `neck=agp` on the command line)"
+        )
+    return cls

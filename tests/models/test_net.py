@@ -1,0 +1,179 @@
+"""BEVNet and build_net: assembly from partials, default necks, parameter counts, flips, gradients, Hydra."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from bev360.geometry import BEVGrid, DualFisheyeCamera
+from bev360.models import AGPNeck, Backbone, BEVNet, DenseSampler, UpsampleConcatNeck, build_net
+from bev360.models.backbones import BACKBONES
+
+SMALL = BEVGrid(rows=40, cols=40, resolution=2.5)
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+def _small_net(name: str = "resnet18", **kwargs) -> BEVNet:
+    return BEVNet(Backbone(name), functools.partial(DenseSampler), grid=SMALL, **kwargs)
+
+
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_dense_output_shapes_with_every_backbone(name: str) -> None:
+    torch.manual_seed(0)
+    net = _small_net(name).eval()
+    size = (32, 64) if name in ("resnet101", "efficientnet_b4") else (64, 128)
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, *size))
+    assert isinstance(net.neck, UpsampleConcatNeck)
+    assert out["seg"].shape == (1, 1, 40, 40)
+    assert out["center"].shape == (1, 1, 40, 40)
+    assert out["offset"].shape == (1, 2, 40, 40)
+    assert out["mask"].shape == (1, 1, 40, 40) and out["mask"].all()
+
+
+def test_gradients_reach_the_backbone_through_the_sampler() -> None:
+    torch.manual_seed(0)
+    net = _small_net().train()
+    out = net(torch.rand(2, 3, 32, 64))
+    (out["seg"].mean() + out["center"].mean() + out["offset"].abs().mean()).backward()
+    grad = net.backbone.body.conv1.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_paper_parameter_count_within_one_percent() -> None:
+    net = BEVNet(Backbone("resnet101"), functools.partial(DenseSampler), grid=BEVGrid())
+    parts = net.param_breakdown()
+    total = sum(p.numel() for p in net.parameters())
+    assert sum(parts.values()) == total
+    # §6.1 per part; the reference's dead `feat` head is left out.
+    assert parts == {"backbone": 27_535_424, "neck": 9_502_848, "sampler": 4_846_468}
+    from bev360.losses import BEVLoss
+
+    paper_counted = total + sum(p.numel() for p in BEVLoss().parameters())
+    assert abs(paper_counted - 42_048_711) / 42_048_711 < 0.01
+
+
+def test_neck_partial_and_ready_modules() -> None:
+    bb = Backbone("resnet18")
+    net = BEVNet(bb, functools.partial(DenseSampler), neck=functools.partial(AGPNeck), grid=SMALL)
+    assert isinstance(net.neck, AGPNeck) and net.neck.in_channels == bb.channels
+    sampler = DenseSampler(128, SMALL, DualFisheyeCamera())
+    net2 = BEVNet(Backbone("resnet18"), sampler, neck=AGPNeck((128, 256)), grid=SMALL)
+    assert net2.sampler is sampler
+    assert net2(torch.rand(1, 3, 32, 64))["seg"].shape == (1, 1, 40, 40)
+
+
+def test_sampler_without_default_neck_needs_explicit_neck() -> None:
+    with pytest.raises(TypeError, match="default_neck"):
+        BEVNet(Backbone("resnet18"), lambda **kw: nn.Identity(), grid=SMALL)
+
+
+def test_channels_last_gives_the_same_outputs() -> None:
+    torch.manual_seed(0)
+    net = _small_net().eval()
+    x = torch.rand(1, 3, 32, 64)
+    with torch.no_grad():
+        ref = net(x)
+        net = net.to(memory_format=torch.channels_last)
+        out = net(x.contiguous(memory_format=torch.channels_last))
+    for key in ("seg", "center", "offset"):
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-4, atol=1e-4)
+
+
+class _PoolBackbone(nn.Module):
+    """Flip-equivariant stand-in backbone that records its input."""
+
+    channels = (3, 3)
+
+    def forward(self, x):
+        self.seen = x
+        return [F.avg_pool2d(x, 8), F.avg_pool2d(x, 16)]
+
+
+class _PointNeck(nn.Module):
+    out_channels = 3
+
+    def __init__(self, in_channels):
+        super().__init__()
+
+    def forward(self, feats):
+        return feats[0] * 2.0
+
+
+class _RecordingSampler(nn.Module):
+    def __init__(self, in_channels, grid, camera, rand_flip=False):
+        super().__init__()
+        self.rand_flip = rand_flip
+
+    @classmethod
+    def default_neck(cls, in_channels):
+        return _PointNeck(in_channels)
+
+    def forward(self, feats):
+        self.seen = feats
+        return {"seg": feats}
+
+
+def test_image_flip_is_per_sample_and_undone_after_the_neck() -> None:
+    torch.manual_seed(0)
+    image = torch.rand(8, 3, 32, 64)
+    plain = BEVNet(_PoolBackbone(), functools.partial(_RecordingSampler), grid=SMALL)
+    flipping = BEVNet(_PoolBackbone(), functools.partial(_RecordingSampler, rand_flip=True), grid=SMALL)
+    assert not plain.rand_flip and flipping.rand_flip  # follows the sampler's switch
+    plain(image)
+    flipping.eval()(image)  # active in eval too, as the reference
+    seen = flipping.backbone.seen
+    flipped = [not torch.equal(seen[i], image[i]) for i in range(8)]
+    assert any(flipped) and not all(flipped)
+    for i in range(8):
+        assert torch.equal(seen[i], image[i].flip(-1) if flipped[i] else image[i])
+    torch.testing.assert_close(flipping.sampler.seen, plain.sampler.seen)
+
+
+def test_paper_dense_turns_on_image_flip() -> None:
+    net = BEVNet(
+        Backbone("resnet18", compat="paper"), functools.partial(DenseSampler, compat="paper"), grid=SMALL
+    )
+    assert net.rand_flip and net.sampler.rand_flip
+    assert not _small_net().rand_flip
+    assert not _small_net(rand_flip=False).sampler.rand_flip
+
+
+def _compose(overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="train", overrides=overrides)
+
+
+@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
+@pytest.mark.parametrize(("extra", "neck_cls"), [([], UpsampleConcatNeck), (["neck=agp"], AGPNeck)])
+def test_build_net_from_composed_config(extra, neck_cls) -> None:
+    from hydra.utils import instantiate
+
+    cfg = _compose(
+        ["backbone=resnet18", "sampler=dense", "grid.rows=40", "grid.cols=40", "grid.resolution=2.5"] + extra
+    )
+    net = build_net(cfg.model, instantiate(cfg.grid), instantiate(cfg.camera))
+    assert isinstance(net, BEVNet) and isinstance(net.neck, neck_cls)
+    assert isinstance(net.sampler, DenseSampler) and net.sampler.compat == cfg.compat.name
+    with torch.no_grad():
+        out = net.eval()(torch.rand(1, 3, 32, 64))
+    assert out["seg"].shape == (1, 1, 40, 40)
+
+
+@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
+def test_build_net_accepts_grid_and_camera_configs() -> None:
+    cfg = _compose(
+        ["backbone=resnet18", "grid.rows=40", "grid.cols=40", "grid.resolution=2.5", "compat=paper"]
+    )
+    net = build_net(cfg.model, cfg.grid, cfg.camera)
+    assert net.grid == SMALL
+    assert net.rand_flip and net.backbone.normalize == "dur360bev"
+    with pytest.raises(KeyError, match="model.sampler"):
+        build_net({"backbone": cfg.model.backbone}, None, None)

@@ -1,0 +1,85 @@
+"""bench: figures of run_bench and the CLI that composes conf/train.yaml."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from bev360.bench import CONF_DIR, format_table, main, run_bench, split_bench_args
+from bev360.geometry import BEVGrid
+from bev360.models import Backbone, BEVNet, DenseSampler
+
+SMALL = BEVGrid(rows=40, cols=40, resolution=2.5)
+
+
+def _net() -> BEVNet:
+    torch.manual_seed(0)
+    return BEVNet(Backbone("resnet18"), functools.partial(DenseSampler), grid=SMALL)
+
+
+def test_run_bench_counts_without_timing() -> None:
+    net = _net()
+    res = run_bench(net, image_size=(32, 64), batch=1, device="cpu", timing=False)
+    assert {"params", "params_m", "gmacs", "params_parts", "params_paper_counted", "gmacs_parts"} <= set(res)
+    assert res["params"] == sum(p.numel() for p in net.parameters())
+    assert res["params_m"] == pytest.approx(res["params"] / 1e6)
+    assert res["params_paper_counted"] == res["params"] + 3  # the learned loss weights
+    assert res["timing"] is None
+    # Neck MACs are known in closed form: two 3×3 convs and a 1×1 on the 4 × 8 stride-8 map.
+    hw = 4 * 8
+    neck_macs = hw * 9 * ((128 + 256) * 512 + 512 * 512) + hw * 512 * 128
+    assert res["gmacs_parts"]["neck"] == pytest.approx(neck_macs / 1e9)
+    assert sum(res["gmacs_parts"].values()) == pytest.approx(res["gmacs"])
+    json.dumps(res)  # serialisable
+
+
+@pytest.mark.slow
+def test_run_bench_with_timing_fp32_and_bf16() -> None:
+    res = run_bench(_net(), image_size=(32, 64), batch=2, device="cpu", repeats=1, warmup=0, timing=True)
+    assert set(res["timing"]) == {"fp32", "bf16"}
+    for t in res["timing"].values():
+        assert t["latency_ms_median"] > 0 and t["latency_ms_iqr"] >= 0
+        assert t["throughput_img_s"] > 0 and t["train_step_s_median"] > 0
+        assert t["peak_mem_train_mb"] >= 0
+    assert res["memory_method"] == "cpu_peak_rss_sampled"
+    assert "bf16" in format_table(res)
+
+
+def test_bench_args_split_and_validated() -> None:
+    opts, overrides = split_bench_args(
+        ["experiment=quickstart", "bench.timing=false", "bench.precisions=[bf16]"]
+    )
+    assert overrides == ["experiment=quickstart"]
+    assert opts["timing"] is False and opts["precisions"] == ["bf16"] and opts["repeats"] == 5
+    with pytest.raises(ValueError, match=r"unknown bench options.*repeat"):
+        split_bench_args(["bench.repeat=3"])
+    with pytest.raises(ValueError, match="precisions"):
+        run_bench(_net(), image_size=(32, 64), precisions=["fp16"], timing=False)
+    with pytest.raises(ValueError, match="divisible by 16"):
+        run_bench(_net(), image_size=(30, 64), timing=False)
+
+
+@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
+def test_cli_composes_train_config_and_writes_json(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "bench.json"
+    main(
+        [
+            "experiment=quickstart",
+            "grid.rows=40",
+            "grid.cols=40",
+            "grid.resolution=2.5",
+            "bench.image_size=[32,64]",
+            "bench.timing=false",
+            f"bench.out={out}",
+        ]
+    )
+    res = json.loads(out.read_text())
+    assert res["backbone"] == "resnet18" and res["sampler"] == "DenseSampler"
+    assert res["grid"] == [40, 40] and res["image_size"] == [32, 64]
+    assert res["params"] == sum(res["params_parts"].values())
+    assert res["gmacs"] > 0
+    assert "GMACs" in capsys.readouterr().out
