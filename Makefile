@@ -10,8 +10,19 @@ DATA_DIR ?= data/synthetic
 FRAMES ?= 480
 SEED ?= 0
 PYTEST_ARGS ?=
+# Sweeps (see README "Sweeps and dashboards")
+SAMPLER ?= dense
+BACKBONE ?= resnet18
+GRID_ARGS ?=
+STUDY ?= gamma_quick
+SWEEP_TRIALS ?= 4
+SWEEP_WORKERS ?= 1
+SWEEP_ARGS ?=
+STORAGE ?= sqlite:///logs/optuna/$(STUDY).db
+QUICK_SWEEP ?= trainer.max_epochs=2 ++trainer.limit_train_batches=8 ++trainer.limit_val_batches=4 'data.image_size=[128,256]' model.scheduler.pct_start=0.125 test=false
+RUNS ?= logs
 
-.PHONY: install test train data lint format clean help
+.PHONY: install test test-deps train data lint format clean help sweep sweep-grid report dashboard
 
 help:
 	@echo "make install  - create .venv and install bev360 with its dev extras (idempotent)"
@@ -31,7 +42,21 @@ $(STAMP): pyproject.toml | $(VENV)/bin/python
 
 install: $(STAMP)
 
-test: install
+# System packages the tests drive for real: headless Chromium (report page) and PostgreSQL 15 (multi-worker
+# Optuna studies). Installed from Debian's packages when missing; skipped where apt-get is unavailable.
+test-deps:
+	@need=""; \
+	command -v chromium >/dev/null 2>&1 || need="$$need chromium"; \
+	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || need="$$need postgresql"; \
+	if [ -n "$$need" ]; then \
+	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing:$$need"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need >/dev/null) \
+	      || echo "warning: could not install$$need; the tests that need them will be skipped"; \
+	  else echo "warning:$$need missing and apt-get unavailable; the tests that need them will be skipped"; fi; \
+	fi
+
+test: install test-deps
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 data: install
@@ -39,6 +64,18 @@ data: install
 
 train: install
 	$(PY) -m bev360.train experiment=quickstart
+
+sweep-grid: install
+	$(PY) -m bev360.train --config-dir sweeps --config-name gamma_grid sampler=$(SAMPLER) backbone=$(BACKBONE) $(GRID_ARGS)
+
+sweep: install
+	$(PY) -m bev360.sweep --spec sweeps/gamma_optuna.yaml --study $(STUDY) --n-trials $(SWEEP_TRIALS) --workers $(SWEEP_WORKERS) --storage $(STORAGE) $(SWEEP_ARGS) -- $(QUICK_SWEEP)
+
+report: install
+	$(PY) -m bev360.report $(RUNS) --out reports/index.html
+
+dashboard: install
+	$(VENV)/bin/optuna-dashboard $(patsubst journal:%,%,$(STORAGE))
 
 lint: install
 	$(VENV)/bin/ruff check src tests

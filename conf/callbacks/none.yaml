@@ -1,0 +1,1 @@
+# no callbacks (`callbacks=null` on the command line means this)

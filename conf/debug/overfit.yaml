@@ -1,0 +1,26 @@
+# @package _global_
+# Overfit one training batch (validation runs on that same batch): the loss must fall and IoU rise.
+defaults:
+  - override /trainer: cpu
+  - override /logger: csv
+
+task_name: debug
+tags: [debug, overfit]
+test: false
+
+data:
+  num_workers: 0
+  persistent_workers: false
+  shuffle_train: false
+
+model:
+  viz_every_n_val_steps: 1
+  scheduler: null
+
+trainer:
+  max_epochs: 50
+  max_steps: -1
+  overfit_batches: 1
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  check_val_every_n_epoch: 10

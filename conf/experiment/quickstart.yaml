@@ -1,0 +1,45 @@
+# @package _global_
+# CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler, focal γ = 2.
+# Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, and a BEV grid
+# of 100 × 100 cells at 1 m with 4 heights over the same 100 m square (a quarter of the reference's cells),
+# a 64-channel BEV decoder and a 128-channel neck. IoUs are therefore measured on 1 m cells.
+defaults:
+  - override /data: synthetic
+  - override /backbone: resnet18
+  - override /sampler: dense
+  - override /neck: upsample_concat
+  - override /loss: focal
+  - override /trainer: cpu
+
+task_name: quickstart
+tags: [quickstart, synthetic]
+seed: 0
+
+grid:
+  rows: 100
+  cols: 100
+  resolution: 1.0
+  # metres below the camera: the four middle heights of the reference's eight
+  heights: [-0.875, 0.375, 1.625, 2.875]
+
+data:
+  batch_size: 4
+  image_size: [256, 512]
+  num_workers: 1
+  persistent_workers: true
+
+model:
+  optimizer:
+    lr: 2.0e-3
+  loss:
+    gamma: 2.0
+  sampler:
+    bev_channels: 64
+  neck:
+    mid_channels: 128
+  viz_every_n_val_steps: 20
+
+trainer:
+  max_epochs: 8
+  precision: bf16-mixed
+  log_every_n_steps: 10

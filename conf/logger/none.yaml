@@ -1,0 +1,1 @@
+# no loggers (`logger=null` on the command line means this)

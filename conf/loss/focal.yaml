@@ -1,0 +1,9 @@
+# @package model.loss
+# Focal segmentation loss + balanced-MSE centreness + masked-L1 offsets, learned uncertainty weights.
+_target_: bev360.losses.BEVLoss
+seg: focal
+gamma: 2.0
+alpha: 1.0
+learned_weights: true
+seg_scale: 10.0
+compat: ${compat.name}

@@ -1,0 +1,32 @@
+# BEVLitModule: BEVNet (backbone + neck + sampler) trained with BEVLoss; the parts come from the
+# `backbone`, `sampler`, `neck` and `loss` groups, which fill model.backbone / model.sampler / ... .
+_target_: bev360.lit_module.BEVLitModule
+compat: ${compat.name}
+ranges_m: [100, 50, 20]
+# every N-th validation step renders a BEV picture (0: never)
+viz_every_n_val_steps: 50
+channels_last: true
+scheduler_interval: step
+# OneCycle total = estimated optimizer steps + this (null: 100 under compat paper, as the reference; else 0)
+scheduler_extra_steps: null
+grid: ${grid}
+camera: ${camera}
+
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: 5.0e-4
+  weight_decay: 1.0e-7
+  eps: 1.0e-8
+  betas: [0.9, 0.999]
+
+# Linear one-cycle, stepped once per optimizer step; total_steps comes from the trainer.
+scheduler:
+  _target_: torch.optim.lr_scheduler.OneCycleLR
+  _partial_: true
+  max_lr: ${model.optimizer.lr}
+  pct_start: 0.05
+  anneal_strategy: linear
+  div_factor: 25.0
+  final_div_factor: 1.0e4
+  cycle_momentum: false

@@ -1,0 +1,47 @@
+# Main training config: `python -m bev360.train [group=option ...] [key=value ...]`.
+# Groups after `_self_` override the keys below; `experiment=` and `debug=` come last so they win.
+defaults:
+  - _self_
+  - data: synthetic
+  - model: bev
+  - backbone: resnet18
+  - sampler: dense
+  - neck: null
+  - loss: focal
+  - trainer: cpu
+  - logger: csv
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - compat: clean
+  - experiment: null
+  - debug: null
+
+task_name: train
+tags: [dev]
+# Global seed for lightning.seed_everything(workers=True); 0 is a valid seed, null draws a random one.
+seed: 0
+train: true
+# Test the best checkpoint after fitting.
+test: true
+# Resume: a checkpoint path, or `last` for last.ckpt of the newest earlier run of this task_name.
+ckpt_path: null
+# The value train() returns to a sweeper (a key logged by BEVLitModule).
+optimized_metric: val/iou_100
+# torch.use_deterministic_algorithms via trainer.deterministic.
+deterministic: false
+
+# One geometry for everything: the model's lattice, the range crops of the metric and the target check.
+grid:
+  _target_: bev360.geometry.BEVGrid
+  rows: 200
+  cols: 200
+  resolution: 0.5
+  # metres below the camera (down-positive), data_and_eval.md §3.3
+  heights: [-3.375, -2.125, -0.875, 0.375, 1.625, 2.875, 4.125, 5.375]
+
+camera:
+  _target_: bev360.geometry.DualFisheyeCamera
+  # equidistant lenses of the Ricoh Theta S as the reference models them (data_and_eval.md §3.1)
+  fov_deg: 203.0
+  image_size: [640, 1280]

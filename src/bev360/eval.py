@@ -1,0 +1,166 @@
+"""Evaluation entry point: ``python -m bev360.eval ckpt_path=PATH`` (one device, writes metrics.json)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from bev360.lit_module import CONFIG_KEY
+from bev360.runs import (
+    CONFIG_DIR,
+    METRICS_FILE,
+    RankedLogger,
+    git_revision,
+    instantiate_callbacks,
+    instantiate_loggers,
+    null_group_overrides,
+    print_summary,
+    resolve_ckpt_path,
+    seed_run,
+    task_wrapper,
+    to_float,
+    write_metrics,
+)
+
+log = RankedLogger(__name__)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint with ``torch.load(weights_only=True)`` (tensors and plain values only)."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # an unsafe or corrupt file: say which and what to do
+        raise RuntimeError(
+            f"cannot load checkpoint {path} with weights_only=True ({err}); it must be a bev360 training "
+            "checkpoint (.ckpt written by ModelCheckpoint) from a trusted source"
+        ) from err
+
+
+def run_config_for(cfg: DictConfig, checkpoint: dict[str, Any]) -> DictConfig:
+    """The config to rebuild from: model, grid, camera and data from the checkpoint, the rest from ``cfg``.
+
+    A ``data=...`` group override evaluates on that data instead; ``data.<key>=...`` overrides are applied on top
+    of the checkpoint's data node. Checkpoints without a stored config use ``cfg`` as composed.
+    """
+    stored = checkpoint.get(CONFIG_KEY)
+    if stored is None:
+        log.warning(f"{cfg.ckpt_path} carries no run config: building the model from the eval config")
+        return cfg
+    stored_cfg = OmegaConf.create(stored)
+    merged = cfg.copy()
+    overrides = _task_overrides()
+    data_group = any(o.lstrip("+~").split("=")[0] == "data" for o in overrides)
+    for key in ("model", "grid", "camera") + (() if data_group else ("data",)):
+        if key not in stored_cfg:
+            raise KeyError(
+                f"checkpoint {cfg.ckpt_path} config lacks `{key}`; it was not written by bev360.train"
+            )
+        OmegaConf.update(merged, key, stored_cfg[key], merge=False, force_add=True)
+    if not data_group:
+        for o in overrides:
+            key = o.lstrip("+~").split("=")[0]
+            if key.startswith("data."):
+                OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False, force_add=True)
+    return merged
+
+
+def _plain(value: Any) -> Any:
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
+def _task_overrides() -> list[str]:
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return []
+    return list(HydraConfig.get().overrides.task)
+
+
+@task_wrapper
+def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Test the checkpoint ``cfg.ckpt_path`` on its held-out data; write metrics.json in the run dir."""
+    start = time.perf_counter()
+    ckpt_path = resolve_ckpt_path(cfg)
+    if ckpt_path is None:
+        raise ValueError("eval needs ckpt_path=/path/to/file.ckpt")
+    checkpoint = load_checkpoint(ckpt_path)
+    run_cfg = run_config_for(cfg, checkpoint)
+    seed = seed_run(cfg.get("seed"))
+    datamodule: L.LightningDataModule = instantiate(run_cfg.data)
+    model: L.LightningModule = instantiate(run_cfg.model)
+    try:
+        model.load_state_dict(checkpoint["state_dict"])
+    except (RuntimeError, KeyError) as err:
+        raise RuntimeError(
+            f"checkpoint {ckpt_path} does not fit the model built from its config (model.backbone / "
+            f"model.sampler / grid changed?): {str(err)[:600]}"
+        ) from err
+    model.run_config = checkpoint.get(CONFIG_KEY)
+    loggers = instantiate_loggers(cfg.get("logger"))
+    callbacks = instantiate_callbacks(cfg.get("callbacks"))
+    trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    if trainer.world_size > 1:
+        log.warning(
+            "evaluating on several processes: DistributedSampler may repeat frames of an uneven split"
+        )
+    trainer.test(model, datamodule=datamodule)
+    test = {k: v for k, v in ((k, to_float(v)) for k, v in trainer.callback_metrics.items()) if v is not None}
+
+    stored = checkpoint.get(CONFIG_KEY) or {}
+    summary: dict[str, Any] = {
+        "task_name": cfg.get("task_name"),
+        "stage": "test",
+        "iou_100": test.get("test/iou_100"),
+        "iou_50": test.get("test/iou_50"),
+        "iou_20": test.get("test/iou_20"),
+        "params_m": getattr(model, "params_m", None),
+        "eff_score": test.get("test/eff_score"),
+        "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        "backbone": getattr(model.net.backbone, "name", None),
+        "sampler": type(model.net.sampler).__name__,
+        "loss": getattr(model.loss, "seg", None),
+        "gamma": getattr(model.loss, "gamma", None),
+        "compat": getattr(model, "compat", None),
+        "seed": seed,
+        "train_seed": stored.get("seed"),
+        "steps": int(checkpoint.get("global_step", 0)),
+        "epochs": int(checkpoint.get("epoch", 0)),
+        "image_size": _plain(run_cfg.data.get("image_size")),
+        "data_root": str(run_cfg.data.get("root")),
+        "wall_time_s": round(time.perf_counter() - start, 2),
+        "git_rev": git_revision(Path(__file__).resolve().parent),
+        "output_dir": str(cfg.paths.output_dir),
+        "checkpoint": str(ckpt_path),
+        "bev_picture": None,
+        "metrics_json": str(Path(cfg.paths.output_dir) / METRICS_FILE),
+    }
+    write_metrics(summary["metrics_json"], summary)
+    print_summary(summary, title=f"bev360 eval of {Path(ckpt_path).name}")
+    metrics = {**test, **{k: v for k, v in summary.items() if not isinstance(v, dict)}}
+    objects = {
+        "cfg": run_cfg,
+        "datamodule": datamodule,
+        "model": model,
+        "trainer": trainer,
+        "summary": summary,
+    }
+    return metrics, objects
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="eval")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point."""
+    evaluate(cfg)
+
+
+if __name__ == "__main__":
+    sys.argv = null_group_overrides(sys.argv)
+    main()

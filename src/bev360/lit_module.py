@@ -1,0 +1,301 @@
+"""BEVLitModule: trains and evaluates a BEVNet with BEVLoss and RangeIoU under Lightning.
+
+Facts: model_and_training.md §5 (optimisation), §9.1 (the reference never zeroes gradients and does not divide
+accumulated losses), platform_notes.md §1.5 (optimizer/scheduler partials) and §5 (range IoU wiring).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+
+from bev360.geometry import REFERENCE_RANGES_M, BEVGrid, DualFisheyeCamera
+from bev360.metrics import RangeIoU, count_parameters, eff_score
+from bev360.models.net import BEVNet
+
+COMPAT_MODES = ("clean", "paper")
+#: Config key whose checkpoint entry holds the resolved run config (a plain dict).
+CONFIG_KEY = "bev360_config"
+_PERSISTENT_GRADS_KEY = "bev360_persistent_grads"
+#: The reference adds these steps to the OneCycle length (total 4,100 for 4,000 iterations, §5).
+PAPER_SCHEDULER_EXTRA_STEPS = 100
+
+
+class BEVLitModule(L.LightningModule):
+    """Lightning wrapper of BEVNet: steps, losses, range IoU, optimizer and scheduler from Hydra partials.
+
+    Args:
+        backbone: a ``bev360.models.backbones.Backbone`` (or compatible module).
+        sampler: a sampler partial completed by BEVNet with ``in_channels``, ``grid``, ``camera``.
+        loss: a ``bev360.losses.BEVLoss``; its learned weights are optimised with the network.
+        optimizer: partial completed with ``params=``.
+        scheduler: partial completed with ``optimizer=`` (and ``total_steps=`` when it takes one and none is set),
+            or None.
+        grid, camera: the BEV lattice and the camera (defaults: the reference ones).
+        neck: neck partial, or None for the sampler's default neck.
+        compat: "clean" or "paper" (never-zeroed gradients, no division of accumulated losses, OneCycle + 100
+            steps, double-counted last IoU batch).
+        ranges_m: square sides in metres of the IoU crops.
+        viz_every_n_val_steps: every N-th validation step returns a BEV picture for ``BEVPictureLogger``
+            (0: never); counted over all validation steps of the run.
+        channels_last: NHWC memory format for the network and its input (faster convolutions on CPU and GPU).
+        scheduler_interval: "step" or "epoch".
+        scheduler_extra_steps: added to the derived OneCycle ``total_steps``; None → 100 under "paper", else 0.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        sampler: Callable[..., nn.Module],
+        loss: nn.Module,
+        optimizer: Callable[..., torch.optim.Optimizer],
+        scheduler: Callable[..., Any] | None = None,
+        grid: BEVGrid | None = None,
+        camera: DualFisheyeCamera | None = None,
+        neck: Callable[..., nn.Module] | None = None,
+        compat: str = "clean",
+        ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+        viz_every_n_val_steps: int = 50,
+        channels_last: bool = True,
+        scheduler_interval: str = "step",
+        scheduler_extra_steps: int | None = None,
+    ) -> None:
+        super().__init__()
+        if compat not in COMPAT_MODES:
+            raise ValueError(
+                f"BEVLitModule compat={compat!r} is unknown; set compat.name to one of {COMPAT_MODES}"
+            )
+        if scheduler_interval not in ("step", "epoch"):
+            raise ValueError(
+                f"BEVLitModule scheduler_interval={scheduler_interval!r}: set model.scheduler_interval to step or epoch"
+            )
+        if int(viz_every_n_val_steps) < 0:
+            raise ValueError(
+                f"model.viz_every_n_val_steps must be >= 0 (0 disables), got {viz_every_n_val_steps}"
+            )
+        if not callable(optimizer):
+            raise TypeError(
+                "model.optimizer must be a `_partial_: true` optimizer node (a callable), got a value"
+            )
+        grid = grid if grid is not None else BEVGrid()
+        camera = camera if camera is not None else DualFisheyeCamera()
+        ranges = tuple(float(r) for r in ranges_m)
+        # Only plain values: checkpoints then load with torch.load(weights_only=True).
+        self.save_hyperparameters(
+            {
+                "compat": compat,
+                "ranges_m": list(ranges),
+                "viz_every_n_val_steps": int(viz_every_n_val_steps),
+                "channels_last": bool(channels_last),
+                "scheduler_interval": scheduler_interval,
+                "scheduler_extra_steps": scheduler_extra_steps,
+            },
+            logger=False,
+        )
+        self.compat = compat
+        self.grid = grid
+        self.net = BEVNet(backbone=backbone, sampler=sampler, neck=neck, grid=grid, camera=camera)
+        if channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last)
+        self.loss = loss
+        self._optimizer_factory = optimizer
+        self._scheduler_factory = scheduler
+        paper = compat == "paper"
+        self.val_iou = RangeIoU(ranges, grid=grid, double_count_last=paper)
+        self.test_iou = RangeIoU(ranges, grid=grid, double_count_last=paper)
+        self.iou_names = self.val_iou.names
+        # Persistent, so bests survive a resume; -1 means "no validation epoch yet".
+        self.register_buffer("val_best", torch.full((len(ranges),), -1.0))
+        # The deployed network only: the loss's learned weights are not part of the model (platform_notes §5.5).
+        self.params_m = count_parameters(self.net) / 1e6
+        #: Resolved run config (plain dict) stored in every checkpoint; set by bev360.train.
+        self.run_config: dict | None = None
+        self._val_steps_seen = 0
+        self._pending_grads: dict[str, Tensor] | None = None
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, image: Tensor) -> dict[str, Tensor]:
+        """(B, 3, H, W) in [0, 1] → dict(seg, center, offset, mask) on the BEV grid."""
+        if self.hparams.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        return self.net(image)
+
+    def _check_batch(self, batch: Mapping[str, Any]) -> None:
+        for key in ("image", "bev_seg", "center", "offset"):
+            if key not in batch:
+                raise KeyError(
+                    f"batch lacks {key!r}: the data module must yield image, bev_seg, center, offset"
+                )
+        got = tuple(batch["bev_seg"].shape[-2:])
+        if got != self.grid.shape:
+            raise ValueError(
+                f"targets are {got[0]}×{got[1]} but the model grid is {self.grid.rows}×{self.grid.cols}: "
+                "set grid.rows/grid.cols/grid.resolution to match the dataset's BEV targets"
+            )
+
+    def _shared_step(self, batch: Mapping[str, Any]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        self._check_batch(batch)
+        out = self(batch["image"])
+        losses = self.loss(out, batch)
+        return out, losses
+
+    # ------------------------------------------------------------------ training
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        """One micro-batch: forward, BEVLoss, log the terms; returns the loss to back-propagate."""
+        _, losses = self._shared_step(batch)
+        bs = batch["image"].shape[0]
+        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=bs)
+        for key in ("loss_seg", "loss_center", "loss_offset", "w_s", "w_c", "w_o"):
+            if key in losses:
+                self.log(f"train/{key}", losses[key], batch_size=bs)
+        loss = losses["loss"]
+        accumulate = self.trainer.accumulate_grad_batches if self._trainer is not None else 1
+        if self.compat == "paper" and accumulate > 1:
+            # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients (§9.1.2).
+            loss = loss * accumulate
+        return loss
+
+    def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer: torch.optim.Optimizer) -> None:
+        """Zero gradients before each accumulation window, except under compat "paper"."""
+        if self.compat == "paper":
+            # The reference never zeroes: clipped gradients persist and add up across steps (§9.1.1).
+            return
+        super().optimizer_zero_grad(epoch, batch_idx, optimizer)
+
+    # ------------------------------------------------------------------ evaluation
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any] | None:
+        """Loss and IoU statistics of one batch; every N-th step also the tensors of a BEV picture."""
+        out, losses = self._shared_step(batch)
+        self.log(
+            "val/loss", losses["loss"], on_epoch=True, sync_dist=True, batch_size=batch["image"].shape[0]
+        )
+        self.val_iou.update(out["seg"].float(), batch["bev_seg"])
+        every = self.hparams.viz_every_n_val_steps
+        due = every > 0 and not self.trainer.sanity_checking and self._val_steps_seen % every == 0
+        if not self.trainer.sanity_checking:
+            self._val_steps_seen += 1
+        if due:
+            return {"viz": _picture_tensors(batch, out)}
+        return None
+
+    def on_validation_epoch_end(self) -> None:
+        """Log dataset-level IoUs, their bests, the efficiency score and the parameter count."""
+        ious = self.val_iou.compute()  # synced across processes by torchmetrics
+        self.val_iou.reset()
+        if self.trainer.sanity_checking:
+            return
+        values = torch.stack([ious[name].float() for name in self.iou_names]).to(self.val_best)
+        self.val_best.copy_(torch.maximum(self.val_best, values))
+        metrics = {f"val/{name}": float(v) for name, v in zip(self.iou_names, values)}
+        metrics.update({f"val/{name}_best": float(v) for name, v in zip(self.iou_names, self.val_best)})
+        metrics.update(self._efficiency("val", metrics))
+        self.log_dict(metrics, sync_dist=False)
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        """IoU statistics of one test batch."""
+        out, losses = self._shared_step(batch)
+        self.log(
+            "test/loss", losses["loss"], on_epoch=True, sync_dist=True, batch_size=batch["image"].shape[0]
+        )
+        self.test_iou.update(out["seg"].float(), batch["bev_seg"])
+
+    def on_test_epoch_end(self) -> None:
+        """Log the test IoUs, efficiency score and parameter count."""
+        ious = self.test_iou.compute()
+        self.test_iou.reset()
+        metrics = {f"test/{name}": float(ious[name]) for name in self.iou_names}
+        metrics.update(self._efficiency("test", metrics))
+        self.log_dict(metrics, sync_dist=False)
+
+    def _efficiency(self, stage: str, metrics: Mapping[str, float]) -> dict[str, float]:
+        out = {"model/params_m": self.params_m}
+        key = f"{stage}/iou_100"
+        if key in metrics:
+            out[f"{stage}/eff_score"] = eff_score(metrics[key], self.params_m)
+        return out
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self) -> Any:
+        """Complete the optimizer partial (network + loss weights) and the scheduler partial."""
+        # trainer.model, not self: wrapped (FSDP/DDP) parameters are the ones to optimise (platform_notes §1.5).
+        params = [p for p in self.trainer.model.parameters() if p.requires_grad]
+        optimizer = self._optimizer_factory(params=params)
+        if self._scheduler_factory is None:
+            return optimizer
+        kwargs: dict[str, Any] = {}
+        if _needs_total_steps(self._scheduler_factory):
+            extra = self.hparams.scheduler_extra_steps
+            if extra is None:
+                extra = PAPER_SCHEDULER_EXTRA_STEPS if self.compat == "paper" else 0
+            steps = self.trainer.estimated_stepping_batches
+            if not (isinstance(steps, int) or float(steps).is_integer()) or steps <= 0:
+                raise ValueError(
+                    f"cannot derive the scheduler's total_steps from the trainer ({steps}): set trainer.max_steps "
+                    "or trainer.max_epochs, or model.scheduler.total_steps"
+                )
+            kwargs["total_steps"] = int(steps) + int(extra)
+        scheduler = self._scheduler_factory(optimizer=optimizer, **kwargs)
+        config: dict[str, Any] = {
+            "scheduler": scheduler,
+            "interval": self.hparams.scheduler_interval,
+            "frequency": 1,
+        }
+        if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+            config["monitor"] = "val/iou_100"
+        return {"optimizer": optimizer, "lr_scheduler": config}
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Store the resolved run config (plain dict) and, under "paper", the persisting gradients."""
+        checkpoint[CONFIG_KEY] = self.run_config
+        if self.compat == "paper":
+            checkpoint[_PERSISTENT_GRADS_KEY] = {
+                name: p.grad.detach().clone() for name, p in self.named_parameters() if p.grad is not None
+            }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Keep the stored config and the persisting gradients (restored when training starts)."""
+        if checkpoint.get(CONFIG_KEY) is not None:
+            self.run_config = checkpoint[CONFIG_KEY]
+        self._pending_grads = checkpoint.get(_PERSISTENT_GRADS_KEY)
+
+    def on_train_start(self) -> None:
+        """Restore never-zeroed gradients of a resumed "paper" run (Lightning clears them before fitting)."""
+        if self._pending_grads:
+            params = dict(self.named_parameters())
+            for name, grad in self._pending_grads.items():
+                if name in params:
+                    params[name].grad = grad.to(params[name])
+        self._pending_grads = None
+
+
+def _needs_total_steps(factory: Callable[..., Any]) -> bool:
+    """True when the scheduler takes ``total_steps`` and the partial sets neither it nor epochs/steps_per_epoch."""
+    func = factory.func if isinstance(factory, functools.partial) else factory
+    bound = factory.keywords if isinstance(factory, functools.partial) else {}
+    try:
+        params = inspect.signature(func).parameters
+    except (TypeError, ValueError):
+        return False
+    if "total_steps" not in params:
+        return False
+    if bound.get("total_steps") is not None:
+        return False
+    return bound.get("epochs") is None or bound.get("steps_per_epoch") is None
+
+
+def _picture_tensors(batch: Mapping[str, Any], out: Mapping[str, Tensor]) -> dict[str, Any]:
+    """First sample of a batch as CPU float tensors: image (3,H,W), target and logits (R,C)."""
+    stem = batch.get("stem")
+    return {
+        "image": batch["image"][0].detach().float().cpu(),
+        "target": batch["bev_seg"][0, 0].detach().float().cpu(),
+        "logits": out["seg"][0, 0].detach().float().cpu(),
+        "stem": str(stem[0]) if isinstance(stem, Sequence) and len(stem) else "",
+    }

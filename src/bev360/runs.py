@@ -1,0 +1,282 @@
+"""One run's bookkeeping: config location, seeding, instantiation of callbacks and loggers, the run summary
+(metrics.json and the final table), checkpoint lookup, and the task wrapper around train/eval.
+
+Patterns: platform_notes.md §1.3–§1.4 (task wrapper, dict-keyed instantiators, rank-zero logging).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import subprocess
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import lightning as L
+from lightning.pytorch.utilities import rank_zero_only
+from omegaconf import DictConfig, OmegaConf
+
+#: The Hydra config tree, next to src/ in the repository (editable install).
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "conf"
+METRICS_FILE = "metrics.json"
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class RankedLogger(logging.LoggerAdapter):
+    """A logger that prefixes messages with the process rank and, by default, logs on rank 0 only."""
+
+    def __init__(self, name: str = __name__, rank_zero_only: bool = True) -> None:
+        super().__init__(logging.getLogger(name), extra={})
+        self.rank_zero_only = rank_zero_only
+
+    def log(self, level: int, msg: object, *args: Any, **kwargs: Any) -> None:
+        """Log ``msg`` on rank 0 (or every rank when ``rank_zero_only`` is False), prefixed with the rank."""
+        if not self.isEnabledFor(level):
+            return
+        rank = getattr(rank_zero_only, "rank", 0) or 0
+        if self.rank_zero_only and rank != 0:
+            return
+        self.logger.log(level, f"[rank: {rank}] {msg}", *args, **kwargs)
+
+
+log = RankedLogger(__name__)
+
+
+def task_wrapper(task: F) -> F:
+    """Run a task; on failure log the traceback to the run log and re-raise; always close an open W&B run.
+
+    Closing the W&B run matters in multiruns and Optuna loops: otherwise the next WandbLogger silently reuses
+    the open run (platform_notes.md §1.4).
+    """
+
+    @functools.wraps(task)
+    def wrapped(cfg: DictConfig, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return task(cfg, *args, **kwargs)
+        except Exception:
+            log.exception("task failed")
+            raise
+        finally:
+            out = OmegaConf.select(cfg, "paths.output_dir", default=None, throw_on_missing=False)
+            if out is not None:
+                log.info(f"output dir: {out}")
+            _finish_wandb()
+
+    return wrapped  # type: ignore[return-value]
+
+
+def _finish_wandb() -> None:
+    try:
+        import wandb
+    except ImportError:
+        return
+    if wandb.run is not None:
+        wandb.finish()
+
+
+#: Groups whose `none` option means "nothing": `<group>=null` on the command line selects it.
+NULLABLE_GROUPS = ("logger", "callbacks")
+
+
+def null_group_overrides(argv: list[str]) -> list[str]:
+    """Map ``logger=null`` / ``callbacks=null`` to the ``none`` options (Hydra rejects null group overrides)."""
+    out = []
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        out.append(
+            f"{key}=none" if sep and key in NULLABLE_GROUPS and value in ("null", "None", "~") else arg
+        )
+    return out
+
+
+def seed_run(seed: int | None) -> int:
+    """Seed Python, NumPy, torch and dataloader workers; None draws a seed. Returns the seed used (0 included)."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise TypeError(f"seed must be an integer or null, got {seed!r}; set seed=<int> or seed=null")
+    return int(L.seed_everything(seed, workers=True))
+
+
+def instantiate_callbacks(cfg: DictConfig | None) -> list[L.Callback]:
+    """Instantiate every ``_target_`` node of the ``callbacks`` dict (keys are names); null → []."""
+    return _instantiate_dict(cfg, "callbacks", L.Callback)
+
+
+def instantiate_loggers(cfg: DictConfig | None) -> list[Any]:
+    """Instantiate every ``_target_`` node of the ``logger`` dict (keys are names); null → []."""
+    from lightning.pytorch.loggers import Logger
+
+    return _instantiate_dict(cfg, "logger", Logger)
+
+
+def _instantiate_dict(cfg: DictConfig | None, group: str, kind: type) -> list[Any]:
+    from hydra.utils import instantiate
+
+    if not cfg:
+        return []
+    if not isinstance(cfg, DictConfig):
+        raise TypeError(
+            f"config `{group}` must be a mapping of name → _target_ node, got {type(cfg).__name__}"
+        )
+    objects = []
+    for name, node in cfg.items():
+        if not isinstance(node, DictConfig) or "_target_" not in node:
+            continue  # e.g. a key an experiment set to null to drop that entry
+        obj = instantiate(node)
+        if not isinstance(obj, kind):
+            raise TypeError(f"`{group}.{name}` built a {type(obj).__name__}, not a {kind.__name__}")
+        objects.append(obj)
+    return objects
+
+
+def resolved_config(cfg: DictConfig) -> dict[str, Any]:
+    """The run config as a plain, fully resolved dict (what checkpoints store); the `hydra` node is left out."""
+    # `hydra` is skipped, not resolved: some of its keys (sweep dirs) only resolve inside a multirun job.
+    return {str(key): _resolve(cfg, str(key)) for key in cfg if key != "hydra"}
+
+
+def _resolve(cfg: DictConfig, key: str) -> Any:
+    node = cfg[key]
+    # Nodes stay attached to the root, so ${grid} and ${hydra:...} inside them still resolve.
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+def hydra_choices() -> dict[str, str]:
+    """The chosen option of every config group (``backbone``, ``sampler``, ...), or {} outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return {}
+    choices = HydraConfig.get().runtime.choices
+    return {str(k): str(v) for k, v in choices.items() if v is not None and not str(k).startswith("hydra/")}
+
+
+def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Path | None = None) -> Path:
+    """``last.ckpt`` of the most recent earlier run of ``task_name`` under ``log_dir`` (runs and multiruns)."""
+    base = Path(log_dir) / task_name
+    skip = Path(exclude).resolve() if exclude is not None else None
+    found = [
+        p
+        for pattern in ("runs/*/checkpoints/last.ckpt", "multiruns/*/*/checkpoints/last.ckpt")
+        for p in base.glob(pattern)
+        if skip is None or skip not in p.resolve().parents
+    ]
+    if not found:
+        raise FileNotFoundError(
+            f"ckpt_path=last: no {base}/runs/*/checkpoints/last.ckpt found; train `task_name={task_name}` first "
+            "or pass ckpt_path=/path/to/file.ckpt"
+        )
+    return max(found, key=lambda p: p.stat().st_mtime)
+
+
+def resolve_ckpt_path(cfg: DictConfig) -> str | None:
+    """``cfg.ckpt_path`` as a file path: null stays null, ``last`` finds the newest run's last.ckpt."""
+    path = cfg.get("ckpt_path")
+    if path is None:
+        return None
+    if str(path) == "last":
+        return str(find_last_checkpoint(cfg.paths.log_dir, cfg.task_name, exclude=cfg.paths.output_dir))
+    if not Path(path).is_file():
+        raise FileNotFoundError(
+            f"ckpt_path={path}: no such checkpoint file; pass an existing .ckpt or `last`"
+        )
+    return str(path)
+
+
+def git_revision(root: str | Path) -> str | None:
+    """``git describe``-style revision of the repository at ``root`` (``<sha>`` + ``-dirty``), or None."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{sha}-dirty" if dirty else sha
+
+
+def to_float(value: Any) -> float | None:
+    """A logged metric (tensor or number) as a float; None when absent or not finite."""
+    if value is None:
+        return None
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return out if math.isfinite(out) else None
+
+
+@rank_zero_only
+def write_metrics(path: str | Path, metrics: Mapping[str, Any]) -> Path:
+    """Write the run summary as indented JSON (rank 0 only)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(dict(metrics), indent=2, sort_keys=False, default=str) + "\n")
+    return path
+
+
+@rank_zero_only
+def print_summary(metrics: Mapping[str, Any], title: str = "bev360 run") -> None:
+    """Print the final table: IoU at each range, parameters, efficiency score, wall time and output paths."""
+    from rich.console import Console
+    from rich.table import Table
+
+    def fmt(value: Any, spec: str) -> str:
+        return "–" if value is None else format(value, spec)
+
+    table = Table(title=title)
+    for name in ("IoU_100", "IoU_50", "IoU_20", "params (M)", "eff. score", "wall time (s)"):
+        table.add_column(name, justify="right")
+    table.add_row(
+        fmt(metrics.get("iou_100"), ".4f"),
+        fmt(metrics.get("iou_50"), ".4f"),
+        fmt(metrics.get("iou_20"), ".4f"),
+        fmt(metrics.get("params_m"), ".3f"),
+        fmt(metrics.get("eff_score"), ".3f"),
+        fmt(metrics.get("wall_time_s"), ".1f"),
+    )
+    console = Console()
+    console.print(table)
+    for key, label in (
+        ("metrics_json", "metrics.json"),
+        ("bev_picture", "BEV picture"),
+        ("checkpoint", "checkpoint"),
+    ):
+        if metrics.get(key):
+            console.print(f"{label}: {metrics[key]}", soft_wrap=True)
+
+
+@rank_zero_only
+def log_hyperparameters(cfg: DictConfig, model: L.LightningModule, loggers: list[Any]) -> None:
+    """Send the resolved config, the group choices (``choice/<group>``) and parameter counts to every logger."""
+    if not loggers:
+        return
+    params: dict[str, Any] = {
+        key: OmegaConf.to_container(cfg[key], resolve=True)
+        if isinstance(cfg.get(key), DictConfig)
+        else cfg.get(key)
+        for key in ("model", "data", "trainer", "callbacks", "compat", "grid", "camera")
+        if key in cfg
+    }
+    for key in ("task_name", "tags", "seed", "ckpt_path"):
+        params[key] = OmegaConf.to_container(cfg[key]) if OmegaConf.is_config(cfg.get(key)) else cfg.get(key)
+    params.update({f"choice/{k}": v for k, v in hydra_choices().items()})
+    n_total = sum(p.numel() for p in model.parameters())
+    params["model/params/total"] = n_total
+    params["model/params/trainable"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    params["model/params_m"] = getattr(model, "params_m", n_total / 1e6)
+    net = getattr(model, "net", None)
+    if net is not None and hasattr(net, "param_breakdown"):
+        params.update({f"model/params/{k}": v for k, v in net.param_breakdown().items()})
+    for logger in loggers:
+        logger.log_hyperparams(params)

@@ -1,0 +1,178 @@
+"""Training entry point: ``python -m bev360.train [overrides]`` (e.g. ``experiment=quickstart``)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import LearningRateMonitor
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
+from bev360.runs import (
+    CONFIG_DIR,
+    METRICS_FILE,
+    RankedLogger,
+    git_revision,
+    hydra_choices,
+    instantiate_callbacks,
+    instantiate_loggers,
+    log_hyperparameters,
+    null_group_overrides,
+    print_summary,
+    resolve_ckpt_path,
+    resolved_config,
+    seed_run,
+    task_wrapper,
+    to_float,
+    write_metrics,
+)
+
+log = RankedLogger(__name__)
+
+
+@task_wrapper
+def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fit (``cfg.train``), then test the best checkpoint (``cfg.test``); write metrics.json in the run dir.
+
+    Returns the logged metrics merged with the run summary, and the objects built (cfg, datamodule, model,
+    callbacks, loggers, trainer, summary).
+    """
+    start = time.perf_counter()
+    seed = seed_run(cfg.get("seed"))
+    with open_dict(cfg):
+        cfg.seed = seed  # the seed actually used, also when drawn at random
+    log.info(f"data <{cfg.data._target_}>, model <{cfg.model._target_}>, seed {seed}")
+    datamodule: L.LightningDataModule = instantiate(cfg.data)
+    model: L.LightningModule = instantiate(cfg.model)
+    model.run_config = resolved_config(cfg)
+
+    loggers = instantiate_loggers(cfg.get("logger"))
+    callbacks = instantiate_callbacks(cfg.get("callbacks"))
+    if not loggers and any(isinstance(c, LearningRateMonitor) for c in callbacks):
+        log.warning("no logger configured: dropping LearningRateMonitor")
+        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
+    # Always on: resuming must continue the data order and sampling exactly, whatever callbacks are chosen.
+    callbacks.append(RNGStateCheckpoint())
+    trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    log_hyperparameters(cfg, model, loggers)
+
+    val_metrics: dict[str, float] = {}
+    paths: dict[str, str | None] = {"checkpoint": None, "best_checkpoint": None}
+    if cfg.get("train", True):
+        trainer.fit(model, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=True)
+        val_metrics = _floats(trainer.callback_metrics)
+        # Read now: testing a checkpoint restores the callback state stored in it, with older paths.
+        callback = trainer.checkpoint_callback
+        paths["checkpoint"] = getattr(callback, "last_model_path", "") or None
+        paths["best_checkpoint"] = _best_checkpoint(trainer)
+
+    test_metrics: dict[str, float] = {}
+    if cfg.get("test", False):
+        ckpt = paths["best_checkpoint"] if cfg.get("train", True) else resolve_ckpt_path(cfg)
+        if ckpt is None:
+            log.warning(
+                "no best checkpoint (no ModelCheckpoint, or nothing saved): testing the current weights"
+            )
+        trainer.test(model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True)
+        test_metrics = _floats(trainer.callback_metrics)
+
+    summary = run_summary(cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start)
+    summary.update(paths)
+    summary["metrics_json"] = str(Path(cfg.paths.output_dir) / METRICS_FILE)
+    write_metrics(summary["metrics_json"], summary)
+    if test_metrics or val_metrics:
+        print_summary(summary, title=f"bev360 {cfg.task_name}")
+    metrics = {**val_metrics, **test_metrics, **{k: v for k, v in summary.items() if not isinstance(v, dict)}}
+    objects = {
+        "cfg": cfg,
+        "datamodule": datamodule,
+        "model": model,
+        "callbacks": callbacks,
+        "loggers": loggers,
+        "trainer": trainer,
+        "summary": summary,
+    }
+    return metrics, objects
+
+
+def _floats(metrics: dict[str, Any]) -> dict[str, float]:
+    return {k: v for k, v in ((k, to_float(v)) for k, v in metrics.items()) if v is not None}
+
+
+def _plain(value: Any) -> Any:
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
+def _best_checkpoint(trainer: L.Trainer) -> str | None:
+    callback = trainer.checkpoint_callback
+    path = getattr(callback, "best_model_path", "") if callback is not None else ""
+    return path or None
+
+
+def run_summary(
+    cfg: DictConfig,
+    model: L.LightningModule,
+    trainer: L.Trainer,
+    val: dict[str, float],
+    test: dict[str, float],
+    wall_time_s: float,
+) -> dict[str, Any]:
+    """The metrics.json record of one run: headline IoUs (test if run, else last validation) and provenance."""
+    stage = "test" if test else "val"
+    source = test if test else val
+    headline = {name: source.get(f"{stage}/{name}") for name in ("iou_100", "iou_50", "iou_20")}
+    params_m = getattr(model, "params_m", None)
+    choices = hydra_choices()
+    net = getattr(model, "net", None)
+    loss = getattr(model, "loss", None)
+    pictures = [c for c in trainer.callbacks if isinstance(c, BEVPictureLogger)]
+    picture = pictures[0].last_path if pictures else None
+    return {
+        "task_name": cfg.get("task_name"),
+        "experiment": choices.get("experiment"),
+        "stage": stage,
+        **headline,
+        "params_m": params_m,
+        "eff_score": source.get(f"{stage}/eff_score"),
+        "val": {k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
+        "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        "sampler": choices.get("sampler") or type(getattr(net, "sampler", None)).__name__,
+        "backbone": choices.get("backbone") or getattr(getattr(net, "backbone", None), "name", None),
+        "neck": type(getattr(net, "neck", None)).__name__,
+        "loss": getattr(loss, "seg", None),
+        "gamma": getattr(loss, "gamma", None),
+        "compat": getattr(model, "compat", None),
+        "seed": cfg.get("seed"),
+        "steps": int(trainer.global_step),
+        "epochs": int(trainer.current_epoch),
+        "precision": str(trainer.precision),
+        "image_size": _plain(cfg.data.get("image_size")),
+        "batch_size": cfg.data.get("batch_size"),
+        "wall_time_s": round(wall_time_s, 2),
+        "git_rev": git_revision(Path(__file__).resolve().parent),
+        "output_dir": str(cfg.paths.output_dir),
+        "bev_picture": str(picture) if picture is not None else None,
+    }
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    """Hydra entry point; returns ``cfg.optimized_metric`` for sweepers."""
+    metrics, _ = train(cfg)
+    name = cfg.get("optimized_metric")
+    if not name:
+        return None
+    if name not in metrics:
+        raise KeyError(f"optimized_metric={name!r} was not logged; logged keys: {sorted(metrics)}")
+    return float(metrics[name])
+
+
+if __name__ == "__main__":
+    sys.argv = null_group_overrides(sys.argv)
+    main()

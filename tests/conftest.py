@@ -1,0 +1,107 @@
+"""Shared fixtures: the real Hydra config composed with small, fast overrides, and a tiny synthetic dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from bev360.runs import CONFIG_DIR
+
+#: Frame size of the tiny dataset (H, 2H, divisible by 16).
+TINY_IMAGE = (64, 128)
+#: 8 frames: 6 train, 2 held out (an even count, so 2-process DDP splits it without padding).
+TINY_FRAMES = 8
+#: A 40 × 40 grid at 2.5 m covers the same 100 m as the reference grid at 1/25 of the BEV cost.
+TINY_GRID = ["grid.rows=40", "grid.cols=40", "grid.resolution=2.5"]
+#: Pillar budgets that fit a 40 × 40 grid (the defaults need 2,500 cells).
+TINY_COARSE_FINE = ["model.sampler.n_coarse=400", "model.sampler.n_anchor=20", "model.sampler.n_fine=400"]
+
+ComposeFn = Callable[..., DictConfig]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A synthetic Dur360BEV root of 8 frames at 64 × 128 (generated once per session)."""
+    from bev360.data import synthetic
+
+    root = tmp_path_factory.mktemp("synthetic") / "tiny"
+    synthetic.generate(
+        root, frames=TINY_FRAMES, seed=0, val_fraction=0.25, image_size=TINY_IMAGE, progress=False
+    )
+    return root
+
+
+def fast_overrides(dataset: Path, output_dir: Path, log_dir: Path) -> list[str]:
+    """Overrides that point a config at the tiny dataset and a temporary run dir and keep it cheap."""
+    return [
+        f"data.root={dataset}",
+        "data.synthetic=null",
+        f"data.image_size=[{TINY_IMAGE[0]},{TINY_IMAGE[1]}]",
+        "data.batch_size=2",
+        "data.num_workers=0",
+        "data.pin_memory=false",
+        "data.persistent_workers=false",
+        *TINY_GRID,
+        f"paths.output_dir={output_dir}",
+        f"paths.log_dir={log_dir}",
+        "trainer.enable_model_summary=false",
+    ]
+
+
+def compose_config(
+    config_name: str,
+    overrides: Sequence[str],
+    dataset: Path | None = None,
+    output_dir: Path | None = None,
+    log_dir: Path | None = None,
+) -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` with ``overrides`` (after the fast ones when a dataset is given)."""
+    base = fast_overrides(dataset, output_dir, log_dir) if dataset is not None else []
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(config_name, overrides=[*base, *overrides], return_hydra_config=True)
+    # Lets ${hydra:...} interpolations and HydraConfig.get() work outside @hydra.main.
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+@pytest.fixture
+def compose_fast(tmp_path: Path, tiny_dataset: Path) -> Iterator[Callable[..., DictConfig]]:
+    """compose(overrides, config_name="train", run="run") → config on the tiny data, run dir tmp_path/<run>."""
+
+    def _compose(overrides: Sequence[str] = (), config_name: str = "train", run: str = "run") -> DictConfig:
+        return compose_config(config_name, overrides, tiny_dataset, tmp_path / run, tmp_path / "logs")
+
+    yield _compose
+    GlobalHydra.instance().clear()
+
+
+#: One short training run shared by the eval and DDP tests: 1 epoch of 3 batches, dense sampler.
+TRAINED_RUN_OVERRIDES = [
+    "logger=csv",
+    "trainer.max_epochs=1",
+    "trainer.num_sanity_val_steps=0",
+    "trainer.log_every_n_steps=1",
+    "model.viz_every_n_val_steps=1",
+]
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_dataset: Path) -> dict[str, Any]:
+    """Train once on the tiny data; returns the metrics and the run dir."""
+    from bev360.train import train
+
+    tmp = tmp_path_factory.mktemp("trained")
+    cfg = compose_config("train", TRAINED_RUN_OVERRIDES, tiny_dataset, tmp / "run", tmp / "logs")
+    try:
+        metrics, objects = train(cfg)
+    finally:
+        GlobalHydra.instance().clear()
+    return {"metrics": metrics, "summary": objects["summary"], "output_dir": tmp / "run", "tmp": tmp}

@@ -1,0 +1,197 @@
+"""The real config tree composes for every choice, interpolates one geometry, and rejects unknown options."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from hydra.errors import MissingConfigException
+from hydra.utils import instantiate
+from omegaconf import MissingMandatoryValue, OmegaConf
+
+from bev360.geometry import BEVGrid
+from bev360.lit_module import BEVLitModule
+from bev360.runs import CONFIG_DIR, null_group_overrides, resolved_config
+from conftest import TINY_COARSE_FINE, TINY_GRID, compose_config
+
+BACKBONES = ("resnet101", "efficientnet_b4", "resnet18", "efficientnet_b0")
+SAMPLERS = {"dense": "DenseSampler", "coarse_fine": "CoarseFineSampler"}
+LOSSES = {"focal": "focal", "bce": "bce"}
+COMPATS = ("clean", "paper")
+PATHS = ["paths.output_dir=/tmp/bev360-test-out", "paths.log_dir=/tmp/bev360-test-logs"]
+
+
+def test_group_options_on_disk_match_the_contract() -> None:
+    options = {
+        g: sorted(p.stem for p in (CONFIG_DIR / g).glob("*.yaml")) for g in ("backbone", "sampler", "loss")
+    }
+    assert options["backbone"] == sorted(BACKBONES)
+    assert options["sampler"] == sorted(SAMPLERS)
+    assert options["loss"] == sorted(LOSSES)
+
+
+@pytest.mark.parametrize(
+    ("backbone", "sampler", "loss", "compat"), list(itertools.product(BACKBONES, SAMPLERS, LOSSES, COMPATS))
+)
+def test_every_combination_composes(backbone: str, sampler: str, loss: str, compat: str) -> None:
+    cfg = compose_config(
+        "train", [f"backbone={backbone}", f"sampler={sampler}", f"loss={loss}", f"compat={compat}", *PATHS]
+    )
+    model = OmegaConf.to_container(cfg.model, resolve=True)
+    assert model["_target_"] == "bev360.lit_module.BEVLitModule"
+    assert model["backbone"]["name"] == backbone
+    assert model["sampler"]["_target_"].endswith(SAMPLERS[sampler])
+    assert model["sampler"]["_partial_"] is True
+    assert model["loss"]["seg"] == LOSSES[loss]
+    # compat reaches every part that reads it
+    for part in (model, model["backbone"], model["sampler"], model["loss"]):
+        assert part["compat"] == compat
+    assert "neck" not in model  # `neck: null`: the sampler's default neck
+
+
+def test_geometry_is_one_source_for_data_and_model() -> None:
+    cfg = compose_config("train", ["grid.rows=40", "grid.cols=40", "grid.resolution=2.5", *PATHS])
+    resolved = resolved_config(cfg)
+    assert resolved["model"]["grid"] == resolved["grid"] == resolved["data"]["grid"]
+    assert resolved["model"]["camera"] == resolved["camera"]
+    grid = instantiate(cfg.grid)
+    assert isinstance(grid, BEVGrid) and grid.shape == (40, 40) and grid.resolution == 2.5
+
+
+def test_unknown_choice_lists_the_valid_options() -> None:
+    with pytest.raises(MissingConfigException) as info:
+        compose_config("train", ["sampler=foo", *PATHS])
+    message = str(info.value)
+    assert "foo" in message and "dense" in message and "coarse_fine" in message
+
+
+def test_unknown_backbone_choice_fails_too() -> None:
+    with pytest.raises(MissingConfigException, match="resnet101"):
+        compose_config("train", ["backbone=resnet1000", *PATHS])
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml")))
+def test_experiments_compose(experiment: str) -> None:
+    cfg = compose_config("train", [f"experiment={experiment}", *PATHS])
+    resolved_config(cfg)  # every interpolation outside `hydra` resolves
+    assert cfg.task_name == experiment
+
+
+def test_paper_experiments_carry_the_reference_optimisation() -> None:
+    dense = compose_config("train", ["experiment=paper_dense_rn101", *PATHS])
+    assert dense.model.backbone.name == "resnet101" and dense.model.sampler._target_.endswith("DenseSampler")
+    assert dense.model.loss.gamma == 1.0
+    cf = compose_config("train", ["experiment=paper_coarse_fine_enb4", *PATHS])
+    assert cf.model.backbone.name == "efficientnet_b4" and cf.model.sampler._target_.endswith(
+        "CoarseFineSampler"
+    )
+    assert cf.model.loss.gamma == 2.0
+    for cfg in (dense, cf):
+        opt, sched, tr = cfg.model.optimizer, cfg.model.scheduler, cfg.trainer
+        assert (opt._target_, opt.lr, opt.weight_decay, opt.eps) == ("torch.optim.AdamW", 5e-5, 1e-7, 1e-8)
+        assert sched._target_ == "torch.optim.lr_scheduler.OneCycleLR" and sched.max_lr == 5e-5
+        assert (sched.pct_start, sched.anneal_strategy, sched.div_factor, sched.final_div_factor) == (
+            0.05,
+            "linear",
+            25.0,
+            1e4,
+        )
+        assert cfg.model.scheduler_extra_steps == 100
+        assert (tr.max_steps, tr.accumulate_grad_batches, tr.gradient_clip_val) == (4000, 5, 5.0)
+        assert cfg.data.batch_size == 6 and cfg.data.image_size is None and tr.accelerator == "gpu"
+
+
+def test_quickstart_is_a_cpu_run_on_synthetic_data() -> None:
+    cfg = compose_config("train", ["experiment=quickstart", *PATHS])
+    assert cfg.trainer.accelerator == "cpu" and cfg.model.backbone.pretrained is None
+    assert cfg.data._target_.endswith("Dur360BEVDataModule") and cfg.data.synthetic is not None
+    h, w = cfg.data.image_size
+    assert h % 16 == 0 and w % 16 == 0 and w == 2 * h
+
+
+@pytest.mark.parametrize("debug", ["smoke", "overfit"])
+def test_debug_configs_compose(debug: str) -> None:
+    cfg = compose_config("train", [f"debug={debug}", *PATHS])
+    resolved_config(cfg)
+    assert cfg.trainer.accelerator == "cpu"
+    if debug == "overfit":
+        assert cfg.trainer.overfit_batches == 1
+
+
+def test_eval_config_requires_a_checkpoint() -> None:
+    cfg = compose_config("eval", PATHS)
+    with pytest.raises(MissingMandatoryValue):
+        _ = cfg.ckpt_path
+    cfg = compose_config("eval", ["ckpt_path=/some/file.ckpt", *PATHS])
+    assert cfg.ckpt_path == "/some/file.ckpt" and cfg.trainer.devices == 1 and "csv" in cfg.logger
+
+
+def test_seed_zero_and_null_survive_composition() -> None:
+    assert compose_config("train", ["seed=0", *PATHS]).seed == 0
+    assert compose_config("train", ["seed=null", *PATHS]).seed is None
+
+
+def test_deterministic_flag_reaches_the_trainer() -> None:
+    assert compose_config("train", ["deterministic=true", *PATHS]).trainer.deterministic is True
+    assert compose_config("train", PATHS).trainer.deterministic is False
+
+
+def test_neck_is_absent_by_default_and_selectable() -> None:
+    assert "neck" not in compose_config("train", PATHS).model
+    cfg = compose_config("train", ["neck=agp", *PATHS])
+    assert cfg.model.neck._target_ == "bev360.models.necks.AGPNeck" and cfg.model.neck._partial_
+
+
+def test_wandb_mode_follows_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    cfg = compose_config("train", ["logger=default", *PATHS])
+    assert set(cfg.logger) == {"csv", "wandb"}
+    assert cfg.logger.wandb.mode == "offline"
+    assert cfg.logger.wandb.save_dir == "/tmp/bev360-test-out"
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    assert compose_config("train", ["logger=wandb", *PATHS]).logger.wandb.mode == "disabled"
+
+
+def test_logger_null_composes() -> None:
+    assert not compose_config("train", ["logger=none", *PATHS]).get("logger")
+    assert null_group_overrides(["logger=null", "callbacks=null", "neck=agp", "seed=null"]) == [
+        "logger=none",
+        "callbacks=none",
+        "neck=agp",
+        "seed=null",
+    ]
+
+
+def test_dense_data_root_comes_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DUR360BEV_ROOT", "/datasets/dur360bev")
+    cfg = compose_config("train", ["data=dur360bev", *PATHS])
+    assert cfg.data.root == "/datasets/dur360bev" and cfg.data.synthetic is None
+
+
+@pytest.mark.parametrize(
+    ("backbone", "sampler", "extra"),
+    [("resnet18", "dense", []), ("efficientnet_b0", "coarse_fine", TINY_COARSE_FINE)],
+)
+def test_model_instantiates_and_predicts_on_the_grid(backbone: str, sampler: str, extra: list[str]) -> None:
+    cfg = compose_config("train", [f"backbone={backbone}", f"sampler={sampler}", *TINY_GRID, *extra, *PATHS])
+    model = instantiate(cfg.model)
+    assert isinstance(model, BEVLitModule)
+    assert type(model.net.sampler).__name__ == SAMPLERS[sampler]
+    assert model.net.backbone.name == backbone
+    model.eval()
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, 64, 128))
+    assert out["seg"].shape == (1, 1, 40, 40) and out["offset"].shape == (1, 2, 40, 40)
+    assert bool(out["mask"].all())  # evaluation predicts every cell
+    assert 0 < model.params_m == sum(p.numel() for p in model.net.parameters()) / 1e6
+
+
+def test_paper_compat_reaches_metric_loss_and_backbone() -> None:
+    cfg = compose_config("train", ["compat=paper", *TINY_GRID, *PATHS])
+    model = instantiate(cfg.model)
+    assert model.compat == "paper" and model.loss.compat == "paper"
+    assert model.val_iou.double_count_last and model.test_iou.double_count_last
+    assert model.net.backbone.normalize == "dur360bev"  # resnet under paper: the dataset statistics
+    clean = instantiate(compose_config("train", [*TINY_GRID, *PATHS]).model)
+    assert not clean.val_iou.double_count_last and clean.net.backbone.normalize == "imagenet"

@@ -1,0 +1,79 @@
+"""bev360.eval: a checkpoint alone rebuilds the model and data and reproduces the run's final validation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra.core.global_hydra import GlobalHydra
+
+from bev360.eval import evaluate, load_checkpoint
+from bev360.lit_module import CONFIG_KEY
+from conftest import compose_config
+
+
+@pytest.fixture
+def compose_eval(tmp_path: Path, tiny_dataset: Path):
+    """Compose eval.yaml with only a checkpoint, an output dir and the no-logger option."""
+
+    def _compose(*overrides: str) -> object:
+        paths = [f"paths.output_dir={tmp_path / 'eval'}", f"paths.log_dir={tmp_path / 'logs'}"]
+        return compose_config("eval", [*paths, "trainer.enable_progress_bar=false", *overrides])
+
+    yield _compose
+    GlobalHydra.instance().clear()
+
+
+def test_checkpoint_carries_the_resolved_config(trained_run) -> None:
+    ckpt = load_checkpoint(trained_run["summary"]["checkpoint"])
+    stored = ckpt[CONFIG_KEY]
+    assert stored["model"]["_target_"] == "bev360.lit_module.BEVLitModule"
+    assert stored["grid"]["rows"] == 40 and stored["model"]["grid"] == stored["grid"]
+    assert stored["data"]["image_size"] == [64, 128]
+    assert stored["seed"] == 0 and "hydra" not in stored
+
+
+def test_eval_reproduces_the_final_validation(trained_run, compose_eval, tmp_path: Path) -> None:
+    ckpt = trained_run["summary"]["checkpoint"]
+    metrics, objects = evaluate(compose_eval(f"ckpt_path={ckpt}"))
+    val = trained_run["summary"]["val"]
+    for r in (100, 50, 20):
+        assert metrics[f"test/iou_{r}"] == pytest.approx(val[f"iou_{r}"], abs=1e-7)
+    summary = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert summary["iou_100"] == pytest.approx(val["iou_100"], abs=1e-7)
+    assert summary["checkpoint"] == ckpt and summary["steps"] == trained_run["summary"]["steps"]
+    assert summary["params_m"] == pytest.approx(trained_run["summary"]["params_m"])
+    assert summary["eff_score"] == pytest.approx(val["eff_score"], rel=1e-6)
+    # rebuilt from the checkpoint's config, not from eval.yaml's defaults (a 200 × 200 grid, 640 × 1280 frames)
+    assert objects["model"].grid.shape == (40, 40)
+    assert list(objects["cfg"].data.image_size) == [64, 128]
+
+
+def test_eval_data_overrides_apply_on_top_of_the_checkpoint(trained_run, compose_eval) -> None:
+    ckpt = trained_run["summary"]["checkpoint"]
+    metrics, objects = evaluate(compose_eval(f"ckpt_path={ckpt}", "data.batch_size=1"))
+    assert objects["datamodule"].batch_size == 1
+    assert metrics["test/iou_100"] == pytest.approx(trained_run["summary"]["val"]["iou_100"], abs=1e-7)
+
+
+def test_eval_refuses_a_missing_checkpoint(compose_eval) -> None:
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        evaluate(compose_eval("ckpt_path=/nope/last.ckpt"))
+
+
+def test_eval_refuses_a_file_that_is_not_a_checkpoint(compose_eval, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.ckpt"
+    bad.write_text("not a checkpoint")
+    with pytest.raises(RuntimeError, match="bad.ckpt"):
+        evaluate(compose_eval(f"ckpt_path={bad}"))
+
+
+def test_eval_refuses_weights_of_another_architecture(trained_run, compose_eval, tmp_path: Path) -> None:
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    ckpt[CONFIG_KEY]["model"]["backbone"]["name"] = "efficientnet_b0"
+    other = tmp_path / "other.ckpt"
+    torch.save(ckpt, other)
+    with pytest.raises(RuntimeError, match="does not fit"):
+        evaluate(compose_eval(f"ckpt_path={other}"))

@@ -1,0 +1,241 @@
+"""BEVLitModule: logged keys, optimizer/scheduler completion, compat "paper" gradients, checkpoint contents."""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from bev360.geometry import BEVGrid
+from bev360.lit_module import CONFIG_KEY, BEVLitModule
+from bev360.losses import BEVLoss
+from bev360.metrics import eff_score
+from bev360.models.backbones import Backbone
+from bev360.models.samplers import DenseSampler
+
+GRID = BEVGrid(rows=40, cols=40, resolution=2.5)
+IMAGE = (64, 128)
+
+
+class RandomFrames(Dataset):
+    """Fixed random frames with a few vehicle cells, on the 40 × 40 grid."""
+
+    def __init__(self, n: int, seed: int = 0, rows: int = 40) -> None:
+        g = torch.Generator().manual_seed(seed)
+        self.images = torch.rand(n, 3, *IMAGE, generator=g)
+        self.seg = (torch.rand(n, 1, rows, rows, generator=g) > 0.9).float()
+        self.center = torch.rand(n, 1, rows, rows, generator=g) * self.seg
+        self.offset = torch.randn(n, 2, rows, rows, generator=g) * self.seg
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, i: int) -> dict:
+        return {
+            "image": self.images[i],
+            "bev_seg": self.seg[i],
+            "center": self.center[i],
+            "offset": self.offset[i],
+        }
+
+
+def make_module(compat: str = "clean", optimizer=None, scheduler="onecycle", **kwargs) -> BEVLitModule:
+    optimizer = optimizer or functools.partial(torch.optim.AdamW, lr=1e-3)
+    if scheduler == "onecycle":
+        scheduler = functools.partial(
+            torch.optim.lr_scheduler.OneCycleLR, max_lr=1e-3, anneal_strategy="linear"
+        )
+    # rand_flip off: the paper-mode gradient tests need identical gradients for identical batches.
+    sampler = functools.partial(DenseSampler, compat=compat, rand_flip=False)
+    return BEVLitModule(
+        backbone=Backbone("resnet18", compat=compat),
+        sampler=sampler,
+        loss=BEVLoss(compat=compat),
+        optimizer=optimizer,
+        scheduler=scheduler,
+        grid=GRID,
+        compat=compat,
+        **kwargs,
+    )
+
+
+def make_trainer(tmp_path: Path, **kwargs) -> L.Trainer:
+    defaults = {
+        "accelerator": "cpu",
+        "devices": 1,
+        "logger": False,
+        "enable_checkpointing": False,
+        "enable_progress_bar": False,
+        "enable_model_summary": False,
+        "num_sanity_val_steps": 0,
+        "default_root_dir": tmp_path,
+    }
+    return L.Trainer(**{**defaults, **kwargs})
+
+
+def loader(n: int = 4, batch_size: int = 2, seed: int = 0) -> DataLoader:
+    return DataLoader(RandomFrames(n, seed), batch_size=batch_size, shuffle=False)
+
+
+def test_fit_logs_the_contract_keys_and_optimises_the_loss_weights(tmp_path: Path) -> None:
+    module = make_module()
+    trainer = make_trainer(tmp_path, max_epochs=1, log_every_n_steps=1)
+    trainer.fit(module, train_dataloaders=loader(), val_dataloaders=loader(2, seed=1))
+    metrics = trainer.callback_metrics
+    for key in ("train/loss", "train/loss_seg", "train/loss_center", "train/loss_offset"):
+        assert key in metrics and math.isfinite(float(metrics[key]))
+    for r in (100, 50, 20):
+        assert 0.0 <= float(metrics[f"val/iou_{r}"]) <= 1.0
+        assert float(metrics[f"val/iou_{r}_best"]) == pytest.approx(float(metrics[f"val/iou_{r}"]))
+    params_m = sum(p.numel() for p in module.net.parameters()) / 1e6
+    assert float(metrics["model/params_m"]) == pytest.approx(params_m)
+    assert float(metrics["val/eff_score"]) == pytest.approx(
+        eff_score(float(metrics["val/iou_100"]), params_m), rel=1e-5
+    )
+    # The three learned loss weights are in the optimizer and moved away from 0.
+    optimizer = trainer.optimizers[0]
+    in_opt = {id(p) for group in optimizer.param_groups for p in group["params"]}
+    for name in ("w_s", "w_c", "w_o"):
+        w = getattr(module.loss, name)
+        assert id(w) in in_opt
+        assert float(w.detach()) != 0.0
+
+
+@pytest.mark.parametrize(("compat", "extra"), [("clean", 0), ("paper", 100)])
+def test_onecycle_length_comes_from_the_trainer(tmp_path: Path, compat: str, extra: int) -> None:
+    module = make_module(compat=compat)
+    trainer = make_trainer(tmp_path, max_steps=3, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=loader(8))
+    scheduler = trainer.lr_scheduler_configs[0]
+    assert scheduler.interval == "step"
+    assert scheduler.scheduler.total_steps == 3 + extra
+    assert scheduler.scheduler.last_epoch == 3  # stepped once per optimizer step
+
+
+def test_explicit_total_steps_is_kept(tmp_path: Path) -> None:
+    scheduler = functools.partial(torch.optim.lr_scheduler.OneCycleLR, max_lr=1e-3, total_steps=50)
+    module = make_module(scheduler=scheduler)
+    trainer = make_trainer(tmp_path, max_steps=2, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=loader())
+    assert trainer.lr_scheduler_configs[0].scheduler.total_steps == 50
+
+
+def test_no_scheduler_means_a_constant_lr(tmp_path: Path) -> None:
+    module = make_module(scheduler=None)
+    trainer = make_trainer(tmp_path, max_steps=2, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=loader())
+    assert trainer.lr_scheduler_configs == [] and trainer.optimizers[0].param_groups[0]["lr"] == 1e-3
+
+
+def _final_grad(tmp_path: Path, compat: str, max_steps: int, accumulate: int) -> torch.Tensor:
+    torch.manual_seed(0)
+    # lr 0: the weights never change, so every micro-batch of the same frames gives the same gradient g.
+    module = make_module(compat=compat, optimizer=functools.partial(torch.optim.SGD, lr=0.0), scheduler=None)
+    same = DataLoader(RandomFrames(1), batch_size=1)
+    frames = DataLoader(torch.utils.data.ConcatDataset([same.dataset] * 8), batch_size=1)
+    trainer = make_trainer(
+        tmp_path, max_steps=max_steps, accumulate_grad_batches=accumulate, limit_val_batches=0
+    )
+    trainer.fit(module, train_dataloaders=frames)
+    return module.net.sampler.heads.heads["seg"][-1].bias.grad.clone()
+
+
+def test_paper_gradients_persist_across_steps(tmp_path: Path) -> None:
+    for compat in ("clean", "paper"):  # paper also normalises differently, so each mode has its own g
+        g = _final_grad(tmp_path, compat, max_steps=1, accumulate=1)
+        assert g.abs().sum() > 0
+        after_3 = _final_grad(tmp_path, compat, max_steps=3, accumulate=1)
+        if compat == "clean":
+            torch.testing.assert_close(after_3, g)  # zeroed before each step
+        else:
+            torch.testing.assert_close(after_3, 3 * g)  # never zeroed: g + g + g (model_and_training.md §9.1)
+
+
+def test_paper_accumulation_sums_instead_of_averaging(tmp_path: Path) -> None:
+    for compat in ("clean", "paper"):
+        g = _final_grad(tmp_path, compat, max_steps=1, accumulate=1)
+        accumulated = _final_grad(tmp_path, compat, max_steps=1, accumulate=2)
+        # clean: the mean of two equal micro-batch gradients; paper: their sum (§9.1.2)
+        torch.testing.assert_close(accumulated, g if compat == "clean" else 2 * g)
+
+
+def test_targets_on_another_grid_are_refused(tmp_path: Path) -> None:
+    module = make_module()
+    batch = RandomFrames(1, rows=200)[0]
+    batch = {k: v.unsqueeze(0) for k, v in batch.items()}
+    with pytest.raises(ValueError, match="grid.rows"):
+        module.training_step(batch, 0)
+
+
+def test_bad_arguments_are_refused() -> None:
+    with pytest.raises(ValueError, match="compat"):
+        make_module(compat="paperish")
+    with pytest.raises(ValueError, match="scheduler_interval"):
+        make_module(scheduler_interval="batch")
+    with pytest.raises(ValueError, match="viz_every_n_val_steps"):
+        make_module(viz_every_n_val_steps=-1)
+
+
+def test_validation_returns_pictures_every_n_steps(tmp_path: Path) -> None:
+    module = make_module(viz_every_n_val_steps=2)
+    trainer = make_trainer(tmp_path, limit_val_batches=3)
+    returned = []
+
+    class Collect(L.Callback):
+        def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+            returned.append(outputs)
+
+    trainer.callbacks.append(Collect())
+    trainer.validate(module, dataloaders=loader(6, batch_size=2))
+    assert [o is not None for o in returned] == [True, False, True]
+    viz = returned[0]["viz"]
+    assert viz["image"].shape == (3, *IMAGE) and viz["target"].shape == viz["logits"].shape == (40, 40)
+
+
+def test_checkpoint_holds_the_run_config_and_loads_weights_only(tmp_path: Path) -> None:
+    module = make_module()
+    module.run_config = {"model": {"compat": "clean"}, "seed": 0}
+    trainer = make_trainer(tmp_path, max_steps=1, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=loader(2))
+    path = tmp_path / "m.ckpt"
+    trainer.save_checkpoint(path)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    assert ckpt[CONFIG_KEY] == module.run_config
+    assert ckpt["hyper_parameters"]["compat"] == "clean"
+    fresh = make_module()
+    fresh.load_state_dict(ckpt["state_dict"])
+    for (name, a), b in zip(module.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_channels_last_keeps_the_prediction(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    a = make_module(channels_last=True).eval()
+    b = make_module(channels_last=False).eval()
+    b.load_state_dict(a.state_dict())
+    x = torch.rand(1, 3, *IMAGE)
+    with torch.no_grad():
+        torch.testing.assert_close(a(x)["seg"], b(x)["seg"], rtol=1e-4, atol=1e-4)
+
+
+def test_paper_checkpoints_keep_the_never_zeroed_gradients(tmp_path: Path) -> None:
+    module = make_module(compat="paper", scheduler=None)
+    trainer = make_trainer(tmp_path, max_steps=1, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=loader(2))
+    path = tmp_path / "paper.ckpt"
+    trainer.save_checkpoint(path)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    resumed = make_module(compat="paper", scheduler=None)
+    resumed.load_state_dict(ckpt["state_dict"])
+    resumed.on_load_checkpoint(ckpt)
+    resumed.on_train_start()  # where a resumed fit puts them back, after Lightning's zero_grad
+    grads = {n: p.grad for n, p in module.named_parameters() if p.grad is not None}
+    assert grads
+    for name, p in resumed.named_parameters():
+        if name in grads:
+            assert torch.equal(p.grad, grads[name]), name
