@@ -239,3 +239,12 @@ def test_paper_checkpoints_keep_the_never_zeroed_gradients(tmp_path: Path) -> No
     for name, p in resumed.named_parameters():
         if name in grads:
             assert torch.equal(p.grad, grads[name]), name
+
+
+def test_one_cycle_too_short_warmup_is_a_clear_error(tmp_path: Path) -> None:
+    # 20 steps × pct_start 0.05 = a one-step warm-up, which torch's OneCycleLR divides by zero on.
+    scheduler = functools.partial(torch.optim.lr_scheduler.OneCycleLR, max_lr=1e-3, pct_start=0.05)
+    module = make_module(scheduler=scheduler)
+    trainer = make_trainer(tmp_path, max_steps=20, limit_val_batches=0)
+    with pytest.raises(ValueError, match="pct_start"):
+        trainer.fit(module, train_dataloaders=loader())

@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from bev360.lit_module import CONFIG_KEY
 from bev360.runs import (
+    CHOICES_KEY,
     CONFIG_DIR,
     METRICS_FILE,
     RankedLogger,
@@ -115,6 +116,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     test = {k: v for k, v in ((k, to_float(v)) for k, v in trainer.callback_metrics.items()) if v is not None}
 
     stored = checkpoint.get(CONFIG_KEY) or {}
+    choices = stored.get(CHOICES_KEY) or {}
     summary: dict[str, Any] = {
         "task_name": cfg.get("task_name"),
         "stage": "test",
@@ -124,8 +126,9 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "params_m": getattr(model, "params_m", None),
         "eff_score": test.get("test/eff_score"),
         "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
-        "backbone": getattr(model.net.backbone, "name", None),
-        "sampler": type(model.net.sampler).__name__,
+        "experiment": choices.get("experiment"),
+        "backbone": choices.get("backbone") or getattr(model.net.backbone, "name", None),
+        "sampler": choices.get("sampler") or type(model.net.sampler).__name__,
         "loss": getattr(model.loss, "seg", None),
         "gamma": getattr(model.loss, "gamma", None),
         "compat": getattr(model, "compat", None),
@@ -138,7 +141,9 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "wall_time_s": round(time.perf_counter() - start, 2),
         "git_rev": git_revision(Path(__file__).resolve().parent),
         "output_dir": str(cfg.paths.output_dir),
+        "run_dir": str(cfg.paths.output_dir),
         "checkpoint": str(ckpt_path),
+        "ckpt_path": str(ckpt_path),
         "bev_picture": None,
         "metrics_json": str(Path(cfg.paths.output_dir) / METRICS_FILE),
     }

@@ -240,7 +240,14 @@ class BEVLitModule(L.LightningModule):
                     "or trainer.max_epochs, or model.scheduler.total_steps"
                 )
             kwargs["total_steps"] = int(steps) + int(extra)
-        scheduler = self._scheduler_factory(optimizer=optimizer, **kwargs)
+        try:
+            scheduler = self._scheduler_factory(optimizer=optimizer, **kwargs)
+        except ZeroDivisionError as err:  # OneCycleLR with a warm-up phase of one step or less
+            raise ValueError(
+                f"model.scheduler cannot be built for {kwargs.get('total_steps', '?')} total steps: its warm-up "
+                "(pct_start × total_steps) must span at least 2 steps; raise model.scheduler.pct_start or "
+                "train for more steps"
+            ) from err
         config: dict[str, Any] = {
             "scheduler": scheduler,
             "interval": self.hparams.scheduler_interval,

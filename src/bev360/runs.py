@@ -132,6 +132,10 @@ def _instantiate_dict(cfg: DictConfig | None, group: str, kind: type) -> list[An
     return objects
 
 
+#: Key under which checkpoints keep the run's chosen config-group options (sampler, backbone, ...).
+CHOICES_KEY = "hydra_choices"
+
+
 def resolved_config(cfg: DictConfig) -> dict[str, Any]:
     """The run config as a plain, fully resolved dict (what checkpoints store); the `hydra` node is left out."""
     # `hydra` is skipped, not resolved: some of its keys (sweep dirs) only resolve inside a multirun job.

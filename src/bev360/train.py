@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
 from bev360.runs import (
+    CHOICES_KEY,
     CONFIG_DIR,
     METRICS_FILE,
     RankedLogger,
@@ -50,7 +51,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     log.info(f"data <{cfg.data._target_}>, model <{cfg.model._target_}>, seed {seed}")
     datamodule: L.LightningDataModule = instantiate(cfg.data)
     model: L.LightningModule = instantiate(cfg.model)
-    model.run_config = resolved_config(cfg)
+    # The resolved config plus the chosen group options, so eval can name the run's parts the same way.
+    model.run_config = {**resolved_config(cfg), CHOICES_KEY: hydra_choices()}
 
     loggers = instantiate_loggers(cfg.get("logger"))
     callbacks = instantiate_callbacks(cfg.get("callbacks"))
@@ -84,6 +86,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
 
     summary = run_summary(cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start)
     summary.update(paths)
+    summary["run_dir"] = summary["output_dir"]
+    summary["ckpt_path"] = paths["best_checkpoint"] or paths["checkpoint"]
     summary["metrics_json"] = str(Path(cfg.paths.output_dir) / METRICS_FILE)
     write_metrics(summary["metrics_json"], summary)
     if test_metrics or val_metrics:

@@ -35,7 +35,9 @@ def test_lens_centres_and_radius():
     # Equidistant: a ray φ from the front axis lands 320·φ/101.5° px from the front-lens centre.
     for deg in (10.0, 45.0, 80.0, 89.0):
         phi = math.radians(deg)
-        ray = torch.tensor([math.cos(phi), 0.0, -math.sin(phi)], dtype=torch.float64)  # straight below the axis
+        ray = torch.tensor(
+            [math.cos(phi), 0.0, -math.sin(phi)], dtype=torch.float64
+        )  # straight below the axis
         px = cam.project_pixels(ray)
         assert px.tolist() == pytest.approx([959.5, 319.5 + 320.0 * deg / 101.5], abs=1e-6)
 
@@ -104,7 +106,9 @@ def test_project_is_differentiable_and_batched():
     assert uv.shape == (4, 5, 6, 2)
     uv.sum().backward()
     assert pts.grad is not None and torch.isfinite(pts.grad).all()
-    assert torch.autograd.gradcheck(lambda p: cam.project(p), (pts[0, 0, :2].detach().clone().requires_grad_(),))
+    assert torch.autograd.gradcheck(
+        lambda p: cam.project(p), (pts[0, 0, :2].detach().clone().requires_grad_(),)
+    )
 
 
 def test_extrinsics_rotate_the_view():
@@ -116,7 +120,9 @@ def test_extrinsics_rotate_the_view():
     assert cam.project_pixels(left).tolist() == pytest.approx([959.5, 319.5], abs=1e-6)
     g = torch.Generator().manual_seed(3)
     pts = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 60
-    cam_pts = pts @ torch.tensor(rot, dtype=torch.float64).T + torch.tensor([0.0, 0.0, -1.5], dtype=torch.float64)
+    cam_pts = pts @ torch.tensor(rot, dtype=torch.float64).T + torch.tensor(
+        [0.0, 0.0, -1.5], dtype=torch.float64
+    )
     rays = cam.unproject(cam.project(pts))
     # Rays are directions in the LiDAR frame from the camera centre.
     expected = cam_pts @ torch.tensor(rot, dtype=torch.float64)
@@ -130,7 +136,9 @@ def test_polynomial_lens_round_trip_and_principal_point():
     raw = [0.0, 1.0, 0.0, -0.06, 0.0]
     scale = 1.0 / sum(a * phi_max**k for k, a in enumerate(raw))
     poly = [a * scale for a in raw]
-    cam = DualFisheyeCamera(poly_front=poly, poly_rear=poly, center_front=(0.01, -0.02), center_rear=(-0.015, 0.01))
+    cam = DualFisheyeCamera(
+        poly_front=poly, poly_rear=poly, center_front=(0.01, -0.02), center_rear=(-0.015, 0.01)
+    )
     g = torch.Generator().manual_seed(4)
     pts = (torch.rand(1000, 3, generator=g, dtype=torch.float64) - 0.5) * 50
     pts = pts[pts.norm(dim=-1) > 1.0]

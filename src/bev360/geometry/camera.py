@@ -79,7 +79,9 @@ class DualFisheyeCamera:
             phis = torch.linspace(0.0, self.max_angle, 512, dtype=torch.float64)
             r = _polyval(poly, phis)
             if not bool((r[1:] > r[:-1]).all()):
-                raise ValueError(f"{name} = {poly} is not increasing on [0, {math.degrees(self.max_angle):.1f}°]")
+                raise ValueError(
+                    f"{name} = {poly} is not increasing on [0, {math.degrees(self.max_angle):.1f}°]"
+                )
 
     # ------------------------------------------------------------------ helpers
     @property
