@@ -177,3 +177,43 @@ def test_build_net_accepts_grid_and_camera_configs() -> None:
     assert net.rand_flip and net.backbone.normalize == "dur360bev"
     with pytest.raises(KeyError, match="model.sampler"):
         build_net({"backbone": cfg.model.backbone}, None, None)
+
+
+def _first_param_with_grad(module: nn.Module) -> torch.Tensor:
+    first = next(p for p in module.parameters() if p.requires_grad)
+    return first.grad
+
+
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("sampler_name", ["dense", "coarse_fine"])
+def test_every_sampler_backbone_combination_trains_and_evaluates(name: str, sampler_name: str) -> None:
+    """Shapes in train and eval, gradients into the backbone's first layer, and a bf16 autocast forward."""
+    from bev360.models import CoarseFineSampler
+
+    torch.manual_seed(0)
+    if sampler_name == "dense":
+        sampler = functools.partial(DenseSampler)
+    else:  # 1,600 cells: scale the pillar budgets down with the grid
+        sampler = functools.partial(CoarseFineSampler, n_coarse=200, n_anchor=8, n_fine=200)
+    net = BEVNet(Backbone(name), sampler, grid=SMALL)
+    size = (32, 64) if name in ("resnet101", "efficientnet_b4") else (64, 128)
+    image = torch.rand(2, 3, *size)
+
+    out = net.train()(image)
+    assert out["seg"].shape == (2, 1, 40, 40) and out["offset"].shape == (2, 2, 40, 40)
+    if sampler_name == "coarse_fine":
+        sampled = out["mask"].sum(dim=(1, 2, 3))
+        assert (sampled >= 200).all() and (sampled <= 400).all()  # coarse ∪ fine pillars only
+    loss = (out["seg"] * out["mask"]).mean() + out["center"].mean() + out["offset"].abs().mean()
+    loss.backward()
+    grad = _first_param_with_grad(net.backbone)
+    assert grad is not None and grad.abs().sum() > 0
+
+    net.eval()
+    with torch.no_grad():
+        out = net(image)
+        assert out["mask"].all() and out["center"].shape == (2, 1, 40, 40)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = net(image)
+    assert torch.isfinite(low["seg"].float()).all()
+    assert low["seg"].shape == (2, 1, 40, 40)
