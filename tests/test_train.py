@@ -165,11 +165,20 @@ def test_wandb_offline_run_is_written_under_the_run_dir(compose_fast, tmp_path: 
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1, list((tmp_path / "run").iterdir())
     history: dict[str, str] = {}
+    summary: dict[str, str] = {}
     for record in wandb_records(next(runs[0].glob("run-*.wandb"))):
         if record.WhichOneof("record_type") == "history":
             history.update(
                 {item.key or "/".join(item.nested_key): item.value_json for item in record.history.item}
             )
+        if record.WhichOneof("record_type") == "summary":
+            summary.update(
+                {item.key or "/".join(item.nested_key): item.value_json for item in record.summary.update}
+            )
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("iou_100", "iou_50", "iou_20", "eff_score", "params_m"):
+        assert float(summary[f"final/{key}"]) == pytest.approx(metrics[key]), key
+    assert json.loads(summary["final/sampler"]) == metrics["sampler"]
     for key in ("val/iou_100", "val/iou_50", "val/iou_20", "val/eff_score", "train/loss"):
         assert 0.0 <= float(history[key]) < 1e3, key
     assert history["val/bev/_type"] == '"images/separated"'

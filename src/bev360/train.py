@@ -90,6 +90,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     summary["ckpt_path"] = paths["best_checkpoint"] or paths["checkpoint"]
     summary["metrics_json"] = str(Path(cfg.paths.output_dir) / METRICS_FILE)
     write_metrics(summary["metrics_json"], summary)
+    publish_wandb_summary(loggers, summary)
     if test_metrics or val_metrics:
         print_summary(summary, title=f"bev360 {cfg.task_name}")
     metrics = {**val_metrics, **test_metrics, **{k: v for k, v in summary.items() if not isinstance(v, dict)}}
@@ -117,6 +118,34 @@ def _best_checkpoint(trainer: L.Trainer) -> str | None:
     callback = trainer.checkpoint_callback
     path = getattr(callback, "best_model_path", "") if callback is not None else ""
     return path or None
+
+
+#: metrics.json keys copied into each W&B run's summary (as ``final/<key>``) so a workspace or a sweep's group
+#: table sorts and compares runs by IoU per range and efficiency score with no extra set-up.
+WANDB_SUMMARY_KEYS = (
+    "iou_100",
+    "iou_50",
+    "iou_20",
+    "eff_score",
+    "params_m",
+    "stage",
+    "sampler",
+    "backbone",
+    "loss",
+    "gamma",
+    "seed",
+    "steps",
+)
+
+
+def publish_wandb_summary(loggers: list, summary: dict[str, Any]) -> None:
+    """Write the run's headline figures into the summary of every W&B logger (rank 0 only)."""
+    from lightning.pytorch.loggers import WandbLogger
+
+    values = {f"final/{k}": summary[k] for k in WANDB_SUMMARY_KEYS if summary.get(k) is not None}
+    for logger in loggers:
+        if isinstance(logger, WandbLogger) and L.fabric.utilities.rank_zero.rank_zero_only.rank == 0:
+            logger.experiment.summary.update(values)
 
 
 def run_summary(
