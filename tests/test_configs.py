@@ -108,6 +108,13 @@ def test_quickstart_is_a_cpu_run_on_synthetic_data() -> None:
     assert cfg.data._target_.endswith("Dur360BEVDataModule") and cfg.data.synthetic is not None
     h, w = cfg.data.image_size
     assert h % 16 == 0 and w % 16 == 0 and w == 2 * h
+    # Targets and IoUs on the benchmark grid; only the sampler's lattice is coarser.
+    assert (cfg.grid.rows, cfg.grid.cols, cfg.grid.resolution) == (200, 200, 0.5)
+    assert cfg.data.grid.rows == 200
+    model = instantiate(cfg.model)
+    assert model.grid.shape == (200, 200) and model.net.out_grid.shape == (200, 200)
+    assert model.net.grid.shape == (100, 100) and model.net.upsample == 2
+    assert model.val_iou.grid.shape == (200, 200)
 
 
 @pytest.mark.parametrize("debug", ["smoke", "overfit"])

@@ -1,8 +1,8 @@
 # @package _global_
 # CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler, focal γ = 2.
-# Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, and a BEV grid
-# of 100 × 100 cells at 1 m with 4 heights over the same 100 m square (a quarter of the reference's cells),
-# a 64-channel BEV decoder and a 128-channel neck. IoUs are therefore measured on 1 m cells.
+# Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, a sampler
+# lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's cells), a 64-channel BEV
+# decoder and a 128-channel neck. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m.
 defaults:
   - override /data: synthetic
   - override /backbone: resnet18
@@ -15,13 +15,6 @@ task_name: quickstart
 tags: [quickstart, synthetic]
 seed: 0
 
-grid:
-  rows: 100
-  cols: 100
-  resolution: 1.0
-  # metres below the camera: the four middle heights of the reference's eight
-  heights: [-0.875, 0.375, 1.625, 2.875]
-
 data:
   batch_size: 4
   image_size: [256, 512]
@@ -29,6 +22,15 @@ data:
   persistent_workers: true
 
 model:
+  # The sampler works on a 100 × 100 lattice at 1 m with 4 heights; its outputs are upsampled ×2 to the
+  # benchmark's 200 × 200 grid at 0.5 m, on which the targets are rasterised and the IoUs measured.
+  lattice:
+    _target_: bev360.geometry.BEVGrid
+    rows: 100
+    cols: 100
+    resolution: 1.0
+    # metres below the camera: the four middle heights of the reference's eight
+    heights: [-0.875, 0.375, 1.625, 2.875]
   optimizer:
     lr: 2.0e-3
   loss:

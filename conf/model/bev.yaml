@@ -10,6 +10,8 @@ scheduler_interval: step
 # OneCycle total = estimated optimizer steps + this (null: 100 under compat paper, as the reference; else 0)
 scheduler_extra_steps: null
 grid: ${grid}
+# the sampler's lattice when coarser than grid (outputs are upsampled to grid); null = grid
+lattice: null
 camera: ${camera}
 
 optimizer:

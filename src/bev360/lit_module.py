@@ -37,7 +37,7 @@ class BEVLitModule(L.LightningModule):
         optimizer: partial completed with ``params=``.
         scheduler: partial completed with ``optimizer=`` (and ``total_steps=`` when it takes one and none is set),
             or None.
-        grid, camera: the BEV lattice and the camera (defaults: the reference ones).
+        grid, camera: the BEV grid of targets and metrics, and the camera (defaults: the reference ones).
         neck: neck partial, or None for the sampler's default neck.
         compat: "clean" or "paper" (never-zeroed gradients, no division of accumulated losses, OneCycle + 100
             steps, double-counted last IoU batch).
@@ -47,6 +47,8 @@ class BEVLitModule(L.LightningModule):
         channels_last: NHWC memory format for the network and its input (faster convolutions on CPU and GPU).
         scheduler_interval: "step" or "epoch".
         scheduler_extra_steps: added to the derived OneCycle ``total_steps``; None → 100 under "paper", else 0.
+        lattice: the sampler's BEV lattice when coarser than ``grid`` (same square, resolution a whole multiple);
+            its outputs are upsampled to ``grid``, so targets and IoUs stay on ``grid``. None → ``grid``.
     """
 
     def __init__(
@@ -65,6 +67,7 @@ class BEVLitModule(L.LightningModule):
         channels_last: bool = True,
         scheduler_interval: str = "step",
         scheduler_extra_steps: int | None = None,
+        lattice: BEVGrid | None = None,
     ) -> None:
         super().__init__()
         if compat not in COMPAT_MODES:
@@ -85,6 +88,7 @@ class BEVLitModule(L.LightningModule):
             )
         grid = grid if grid is not None else BEVGrid()
         camera = camera if camera is not None else DualFisheyeCamera()
+        lattice = lattice if lattice is not None else grid
         ranges = tuple(float(r) for r in ranges_m)
         # Only plain values: checkpoints then load with torch.load(weights_only=True).
         self.save_hyperparameters(
@@ -100,7 +104,9 @@ class BEVLitModule(L.LightningModule):
         )
         self.compat = compat
         self.grid = grid
-        self.net = BEVNet(backbone=backbone, sampler=sampler, neck=neck, grid=grid, camera=camera)
+        self.net = BEVNet(
+            backbone=backbone, sampler=sampler, neck=neck, grid=lattice, camera=camera, out_grid=grid
+        )
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
         self.loss = loss

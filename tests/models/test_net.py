@@ -217,3 +217,41 @@ def test_every_sampler_backbone_combination_trains_and_evaluates(name: str, samp
             low = net(image)
     assert torch.isfinite(low["seg"].float()).all()
     assert low["seg"].shape == (2, 1, 40, 40)
+
+
+def test_coarse_lattice_outputs_are_upsampled_to_the_output_grid() -> None:
+    """A 20 × 20 lattice at 5 m predicts on the 40 × 40 grid at 2.5 m; offsets (in cells) scale with it."""
+    from bev360.models.net import upsample_outputs
+
+    torch.manual_seed(0)
+    coarse = BEVGrid(rows=20, cols=20, resolution=5.0, heights=(-0.875, 0.375, 1.625))
+    net = BEVNet(Backbone("resnet18"), functools.partial(DenseSampler), grid=coarse, out_grid=SMALL).eval()
+    assert net.upsample == 2
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 64, 128))
+    assert out["seg"].shape == (1, 1, 40, 40) and out["offset"].shape == (1, 2, 40, 40)
+    assert out["mask"].dtype == torch.bool and out["mask"].all()
+
+    low = {
+        "seg": torch.tensor([[[[-1.0, 3.0], [3.0, -1.0]]]]),
+        "center": torch.full((1, 1, 2, 2), 0.5),
+        "offset": torch.ones(1, 2, 2, 2),
+        "mask": torch.tensor([[[[True, False], [False, True]]]]),
+    }
+    up = upsample_outputs(low, 2)
+    assert up["offset"].allclose(torch.full((1, 2, 4, 4), 2.0))  # one coarse cell = two fine cells
+    assert up["center"].allclose(torch.full((1, 1, 4, 4), 0.5))
+    assert up["mask"][0, 0].tolist() == [[True, True, False, False]] * 2 + [[False, False, True, True]] * 2
+    assert (up["seg"][0, 0, :2, :2] < up["seg"][0, 0, :2, 2:]).all()  # bilinear, follows the coarse logits
+
+
+@pytest.mark.parametrize(
+    ("lattice", "message"),
+    [
+        (BEVGrid(rows=20, cols=20, resolution=2.5), "same area"),
+        (BEVGrid(rows=30, cols=30, resolution=100 / 30), "whole multiple"),
+    ],
+)
+def test_lattice_that_does_not_tile_the_output_grid_is_refused(lattice, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        BEVNet(Backbone("resnet18"), functools.partial(DenseSampler), grid=lattice, out_grid=SMALL)

@@ -7,6 +7,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
@@ -35,9 +36,12 @@ class BEVNet(nn.Module):
         grid: BEVGrid | None = None,
         camera: DualFisheyeCamera | None = None,
         rand_flip: bool | None = None,
+        out_grid: BEVGrid | None = None,
     ) -> None:
         super().__init__()
         self.grid = grid if grid is not None else BEVGrid()
+        self.out_grid = out_grid if out_grid is not None else self.grid
+        self.upsample = _upsample_factor(self.grid, self.out_grid)
         self.camera = camera if camera is not None else DualFisheyeCamera()
         if not isinstance(backbone, nn.Module):
             backbone = _instantiate(backbone)
@@ -69,7 +73,8 @@ class BEVNet(nn.Module):
         feats = self.neck(self.backbone(image))  # (B, 128, H/8, W/8)
         if flip is not None:
             feats = torch.where(flip, feats.flip(-1), feats)
-        return self.sampler(feats)
+        out = self.sampler(feats)  # on self.grid
+        return out if self.upsample == 1 else upsample_outputs(out, self.upsample)
 
     def param_breakdown(self) -> dict[str, int]:
         """Parameter count per part: backbone, neck, sampler (decoder and heads included)."""
@@ -77,6 +82,36 @@ class BEVNet(nn.Module):
             name: sum(p.numel() for p in part.parameters())
             for name, part in (("backbone", self.backbone), ("neck", self.neck), ("sampler", self.sampler))
         }
+
+
+def _upsample_factor(lattice: BEVGrid, out_grid: BEVGrid) -> int:
+    """Integer factor from the sampler's lattice to the output grid; both must cover the same square."""
+    if lattice.extent_m != out_grid.extent_m:
+        raise ValueError(
+            f"the model lattice covers ±{lattice.extent_m} m but the output grid ±{out_grid.extent_m} m: "
+            "model.lattice must span the same area as grid (rows × resolution)"
+        )
+    factor = lattice.resolution / out_grid.resolution
+    if abs(factor - round(factor)) > 1e-9 or round(factor) < 1:
+        raise ValueError(
+            f"model.lattice resolution {lattice.resolution} m must be a whole multiple of grid.resolution "
+            f"{out_grid.resolution} m"
+        )
+    return int(round(factor))
+
+
+def upsample_outputs(out: dict[str, Tensor], factor: int) -> dict[str, Tensor]:
+    """Outputs on a coarse lattice → the ``factor``× finer output grid (offsets are in cells, so they scale)."""
+
+    def up(x: Tensor) -> Tensor:
+        return F.interpolate(x, scale_factor=factor, mode="bilinear", align_corners=False)
+
+    return {
+        "seg": up(out["seg"]),
+        "center": up(out["center"]),
+        "offset": up(out["offset"]) * factor,
+        "mask": F.interpolate(out["mask"].float(), scale_factor=factor, mode="nearest") > 0.5,
+    }
 
 
 def build_net(
