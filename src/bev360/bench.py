@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
+from bev360.metrics import count_parameters
 from bev360.models.net import BEVNet, build_net
 
 #: conf/ of the repository (src layout: src/bev360/bench.py → repository root two levels up).
@@ -82,8 +83,8 @@ def run_bench(
     rows, cols = net.grid.rows, net.grid.cols
 
     parts = net.param_breakdown()
-    total = sum(p.numel() for p in net.parameters())
-    loss_params = 0 if loss_fn is None else sum(p.numel() for p in loss_fn.parameters())
+    total = count_parameters(net)
+    loss_params = 0 if loss_fn is None else count_parameters(loss_fn)
     result: dict[str, Any] = {
         "device": _device_name(dev),
         "image_size": [h, w],

@@ -23,6 +23,7 @@ from bev360.runs import (
     instantiate_callbacks,
     instantiate_loggers,
     null_group_overrides,
+    plain,
     print_summary,
     resolve_ckpt_path,
     seed_run,
@@ -71,10 +72,6 @@ def run_config_for(cfg: DictConfig, checkpoint: dict[str, Any]) -> DictConfig:
             if key.startswith("data."):
                 OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False, force_add=True)
     return merged
-
-
-def _plain(value: Any) -> Any:
-    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
 
 
 def _task_overrides() -> list[str]:
@@ -136,7 +133,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "train_seed": stored.get("seed"),
         "steps": int(checkpoint.get("global_step", 0)),
         "epochs": int(checkpoint.get("epoch", 0)),
-        "image_size": _plain(run_cfg.data.get("image_size")),
+        "image_size": plain(run_cfg.data.get("image_size")),
         "data_root": str(run_cfg.data.get("root")),
         "wall_time_s": round(time.perf_counter() - start, 2),
         "git_rev": git_revision(Path(__file__).resolve().parent),

@@ -19,6 +19,8 @@ import lightning as L
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
+from bev360.metrics import count_parameters
+
 #: The Hydra config tree, next to src/ in the repository (editable install).
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "conf"
 METRICS_FILE = "metrics.json"
@@ -209,6 +211,11 @@ def git_revision(root: str | Path) -> str | None:
     return f"{sha}-dirty" if dirty else sha
 
 
+def plain(value: Any) -> Any:
+    """A config node as plain Python containers; any other value as it is."""
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
 def to_float(value: Any) -> float | None:
     """A logged metric (tensor or number) as a float; None when absent or not finite."""
     if value is None:
@@ -273,11 +280,11 @@ def log_hyperparameters(cfg: DictConfig, model: L.LightningModule, loggers: list
         if key in cfg
     }
     for key in ("task_name", "tags", "seed", "ckpt_path"):
-        params[key] = OmegaConf.to_container(cfg[key]) if OmegaConf.is_config(cfg.get(key)) else cfg.get(key)
+        params[key] = plain(cfg.get(key))
     params.update({f"choice/{k}": v for k, v in hydra_choices().items()})
-    n_total = sum(p.numel() for p in model.parameters())
+    n_total = count_parameters(model)
     params["model/params/total"] = n_total
-    params["model/params/trainable"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    params["model/params/trainable"] = count_parameters(model, trainable_only=True)
     params["model/params_m"] = getattr(model, "params_m", n_total / 1e6)
     net = getattr(model, "net", None)
     if net is not None and hasattr(net, "param_breakdown"):

@@ -11,7 +11,7 @@ import hydra
 import lightning as L
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, open_dict
 
 from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
 from bev360.runs import (
@@ -25,6 +25,7 @@ from bev360.runs import (
     instantiate_loggers,
     log_hyperparameters,
     null_group_overrides,
+    plain,
     print_summary,
     resolve_ckpt_path,
     resolved_config,
@@ -110,10 +111,6 @@ def _floats(metrics: dict[str, Any]) -> dict[str, float]:
     return {k: v for k, v in ((k, to_float(v)) for k, v in metrics.items()) if v is not None}
 
 
-def _plain(value: Any) -> Any:
-    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
-
-
 def _best_checkpoint(trainer: L.Trainer) -> str | None:
     callback = trainer.checkpoint_callback
     path = getattr(callback, "best_model_path", "") if callback is not None else ""
@@ -185,7 +182,7 @@ def run_summary(
         "steps": int(trainer.global_step),
         "epochs": int(trainer.current_epoch),
         "precision": str(trainer.precision),
-        "image_size": _plain(cfg.data.get("image_size")),
+        "image_size": plain(cfg.data.get("image_size")),
         "batch_size": cfg.data.get("batch_size"),
         "wall_time_s": round(wall_time_s, 2),
         "git_rev": git_revision(Path(__file__).resolve().parent),
