@@ -18,6 +18,14 @@ storage: null
 overrides:
   - experiment=quickstart
 
+# Trials run first, in this order, before the sampler draws: a spread over γ's range, so even a short study
+# shows the whole curve. Each is enqueued once per study (resumes and other workers skip existing ones).
+enqueue:
+  - {model.loss.gamma: 0.0}
+  - {model.loss.gamma: 5.0}
+  - {model.loss.gamma: 2.0}
+  - {model.loss.gamma: 1.0}
+
 # name = a Hydra override key; type float | int | categorical; float/int take low, high, optional log or step
 params:
   model.loss.gamma:

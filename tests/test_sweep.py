@@ -121,6 +121,9 @@ def test_repository_spec_searches_gamma_with_tpe_and_median_pruning():
     assert isinstance(sweep.make_sampler(spec), optuna.samplers.TPESampler)
     assert isinstance(sweep.make_pruner(spec), optuna.pruners.MedianPruner)
     assert "experiment=quickstart" in spec.overrides
+    # the first trials spread over γ's range before TPE takes over
+    gammas = [e["model.loss.gamma"] for e in spec.enqueue]
+    assert min(gammas) == 0.0 and max(gammas) == 5.0 and len(set(gammas)) == len(gammas) >= 3
 
 
 @pytest.mark.parametrize(
@@ -139,6 +142,10 @@ def test_repository_spec_searches_gamma_with_tpe_and_median_pruning():
         ({"pruner": {"name": "median", "warmup": 3}}, "MedianPruner rejects"),
         ({"direction": "up"}, "maximize or minimize"),
         ({"n_trials": 0}, "positive integer"),
+        ({"enqueue": {"model.loss.gamma": 1.0}}, "enqueue must be a list"),
+        ({"enqueue": [{"model.loss.alpha": 1.0}]}, "enqueue[0]: ['model.loss.alpha'] are not searched"),
+        ({"enqueue": [{"model.loss.gamma": 1.0}, {"model.loss.gamma": 7.0}]}, "enqueue[1]: model.loss.gamma=7.0"),
+        ({"enqueue": [{}]}, "enqueue[0] must be a non-empty mapping"),
     ],
 )
 def test_bad_spec_names_the_file_and_key(tmp_path, changes, needle):
@@ -204,6 +211,23 @@ def test_resumed_study_completes_to_the_target_with_the_same_draws(tmp_path):
             "model.loss.gamma=" + repr(t.params["model.loss.gamma"])
             in (run_dir / ".hydra/overrides.yaml").read_text()
         )
+
+
+def test_enqueued_parameters_run_first_once_even_across_resumes_and_extensions(tmp_path):
+    spread = [{"model.loss.gamma": g} for g in (0.0, 5.0, 2.0)]
+    spec = sweep.spec_from_dict(spec_dict(enqueue=spread))
+    first = sweep.run_sweep(plan_for(tmp_path, spec=spec, n_trials=2), train_fn=fake_train)
+    done = first.get_trials(states=(TrialState.COMPLETE,))
+    assert [t.params["model.loss.gamma"] for t in done] == [0.0, 5.0]
+    # the third enqueued point waits for the next call, which runs it before any sampled trial
+    resumed = sweep.run_sweep(plan_for(tmp_path, spec=spec, n_trials=4), train_fn=fake_train)
+    gammas = [t.params["model.loss.gamma"] for t in resumed.get_trials(states=(TrialState.COMPLETE,))]
+    assert gammas[:3] == [0.0, 5.0, 2.0] and len(gammas) == 4
+    assert gammas[3] not in (0.0, 5.0, 2.0)  # drawn by the sampler, not enqueued again
+    assert not resumed.get_trials(states=(TrialState.WAITING,))
+    # yet another call with the same spec enqueues nothing new and runs nothing
+    again = sweep.run_sweep(plan_for(tmp_path, spec=spec, n_trials=4), train_fn=fake_train)
+    assert len(again.trials) == 4
 
 
 def test_failed_trial_is_recorded_with_its_error_and_the_study_goes_on(tmp_path):

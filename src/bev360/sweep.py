@@ -16,6 +16,8 @@ Semantics:
   ``journal:<path>`` for several workers on one machine (file-locked journal); any SQLAlchemy URL, e.g.
   ``postgresql+psycopg2://user@host/db``, for workers on several machines. SQLite with ``--workers`` > 1 is
   refused: concurrent writers hit "database is locked".
+- The spec's ``enqueue`` list runs first, in order (Optuna's ``enqueue_trial``, skipped for parameter sets the
+  study already holds), so a short study still spans the range before the sampler takes over.
 - Trial ``n`` samples with ``seed + n``, so its parameters do not depend on how the study was split across
   calls or workers.
 """
@@ -87,6 +89,7 @@ _SPEC_KEYS = {
     "params",
     "sampler",
     "pruner",
+    "enqueue",
 }
 
 
@@ -141,6 +144,8 @@ class SweepSpec:
     overrides: tuple[str, ...] = ()
     sampler: Mapping[str, Any] = field(default_factory=lambda: {"name": "TPESampler"})
     pruner: Mapping[str, Any] | None = None
+    #: parameter sets the study runs first, in order (e.g. a spread of γ before TPE takes over)
+    enqueue: tuple[Mapping[str, Any], ...] = ()
     source: str = "<spec>"
 
 
@@ -198,9 +203,10 @@ def spec_from_dict(data: Any, source: str = "<spec>") -> SweepSpec:
     for key, node in (("sampler", sampler), ("pruner", pruner)):
         if node is not None and (not isinstance(node, Mapping) or "name" not in node):
             raise SweepSpecError(f"{source}: `{key}` must be a mapping with a `name` (e.g. name: TPESampler)")
+    param_specs = tuple(_param_from_dict(name, node, source) for name, node in params.items())
     spec = SweepSpec(
         study_name=str(data["study_name"]),
-        params=tuple(_param_from_dict(name, node, source) for name, node in params.items()),
+        params=param_specs,
         direction=direction,
         metric=str(data.get("metric", "val/iou_100")),
         n_trials=n_trials,
@@ -210,6 +216,7 @@ def spec_from_dict(data: Any, source: str = "<spec>") -> SweepSpec:
         overrides=tuple(overrides),
         sampler=dict(sampler),
         pruner=None if pruner is None else dict(pruner),
+        enqueue=_enqueue_from_list(data.get("enqueue"), param_specs, source),
         source=source,
     )
     make_sampler(spec)  # fail now, naming the file, rather than in the first trial
@@ -255,6 +262,42 @@ def _param_from_dict(name: str, node: Any, source: str) -> ParamSpec:
     return ParamSpec(
         name, kind, low=low, high=high, log=log_scale, step=None if step is None else float(step)
     )
+
+
+def _enqueue_from_list(
+    node: Any, params: Sequence[ParamSpec], source: str
+) -> tuple[dict[str, Any], ...]:
+    """Check the spec's ``enqueue`` list: each entry sets searched parameters to values inside their range."""
+    if node is None:
+        return ()
+    by_name = {p.name: p for p in params}
+    if not isinstance(node, list):
+        raise SweepSpecError(
+            f"{source}: enqueue must be a list of parameter mappings, e.g. [{{model.loss.gamma: 0.0}}]"
+        )
+    entries = []
+    for index, entry in enumerate(node):
+        where = f"{source}: enqueue[{index}]"
+        if not isinstance(entry, Mapping) or not entry:
+            raise SweepSpecError(f"{where} must be a non-empty mapping of searched parameters to values")
+        unknown = sorted(set(entry) - set(by_name))
+        if unknown:
+            raise SweepSpecError(f"{where}: {unknown} are not searched parameters; params are {sorted(by_name)}")
+        for name, value in entry.items():
+            param = by_name[name]
+            if param.kind == "categorical":
+                if value not in param.choices:
+                    raise SweepSpecError(f"{where}: {name}={value!r} is not one of {list(param.choices)}")
+            elif (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not param.low <= value <= param.high
+            ):
+                raise SweepSpecError(f"{where}: {name}={value!r} must be a number in [{param.low}, {param.high}]")
+        entries.append(
+            {k: (float(v) if by_name[k].kind == "float" else v) for k, v in entry.items()}
+        )
+    return tuple(entries)
 
 
 def _optuna_class(
@@ -431,6 +474,10 @@ def open_study(plan: SweepPlan, create: bool = True) -> optuna.Study:
             f"study {plan.study_name!r} in {plan.storage} was created to {study.direction.name.lower()}, the spec "
             f"{plan.spec.source} says {plan.spec.direction}; use another --study name"
         )
+    if create:
+        for params in plan.spec.enqueue:
+            # Skipped when a trial with these parameters is already in the study (resumes, other workers).
+            study.enqueue_trial(dict(params), skip_if_exists=True)
     if "overrides" not in study.user_attrs:
         study.set_user_attr("overrides", list(plan.overrides))
         study.set_user_attr("metric", plan.spec.metric)

@@ -179,6 +179,20 @@ def test_build_net_accepts_grid_and_camera_configs() -> None:
         build_net({"backbone": cfg.model.backbone}, None, None)
 
 
+@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
+def test_build_net_samples_on_model_lattice_and_outputs_on_grid() -> None:
+    from hydra.utils import instantiate
+
+    cfg = _compose(["experiment=quickstart"])
+    net = build_net(cfg.model, instantiate(cfg.grid), instantiate(cfg.camera))
+    assert (net.grid.rows, net.grid.resolution) == (100, 1.0)  # the quickstart's sampler lattice
+    assert (net.out_grid.rows, net.out_grid.resolution) == (200, 0.5) and net.upsample == 2
+    assert net.sampler.grid == net.grid
+    with torch.no_grad():
+        out = net.eval()(torch.rand(1, 3, 64, 128))
+    assert out["seg"].shape == (1, 1, 200, 200)
+
+
 def _first_param_with_grad(module: nn.Module) -> torch.Tensor:
     first = next(p for p in module.parameters() if p.requires_grad)
     return first.grad

@@ -117,7 +117,10 @@ def upsample_outputs(out: dict[str, Tensor], factor: int) -> dict[str, Tensor]:
 def build_net(
     model_cfg: Any, grid: BEVGrid | Mapping | None, camera: DualFisheyeCamera | Mapping | None
 ) -> BEVNet:
-    """Build a BEVNet from the Hydra ``model`` node (``backbone``, ``sampler`` partial, optional ``neck``)."""
+    """Build a BEVNet from the Hydra ``model`` node (``backbone``, ``sampler`` partial, optional ``neck``).
+
+    A ``model.lattice`` coarser than ``grid`` becomes the sampler's lattice, upsampled to ``grid`` (as in training).
+    """
     for key in ("backbone", "sampler"):
         if _get(model_cfg, key) is None:
             raise KeyError(f"model config lacks `model.{key}`; pick one with `{key}=...` on the command line")
@@ -125,13 +128,17 @@ def build_net(
         grid = _instantiate(grid)
     if camera is not None and not isinstance(camera, DualFisheyeCamera):
         camera = _instantiate(camera)
+    lattice = _get(model_cfg, "lattice")
+    if lattice is not None and not isinstance(lattice, BEVGrid):
+        lattice = _instantiate(lattice)
     neck_cfg = _get(model_cfg, "neck")
     return BEVNet(
         backbone=_instantiate(_get(model_cfg, "backbone")),
         sampler=_instantiate(_get(model_cfg, "sampler")),
         neck=None if neck_cfg is None else _instantiate(neck_cfg),
-        grid=grid,
+        grid=lattice if lattice is not None else grid,
         camera=camera,
+        out_grid=grid if lattice is not None else None,
     )
 
 
