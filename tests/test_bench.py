@@ -69,6 +69,7 @@ def test_cli_composes_train_config_and_writes_json(tmp_path: Path, capsys) -> No
     main(
         [
             "experiment=quickstart",
+            "model.lattice=null",
             "grid.rows=40",
             "grid.cols=40",
             "grid.resolution=2.5",

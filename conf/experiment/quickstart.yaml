@@ -1,8 +1,9 @@
 # @package _global_
-# CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler, focal γ = 2.
+# CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler.
 # Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, a sampler
-# lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's cells), a 64-channel BEV
-# decoder and a 128-channel neck. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m.
+# lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's cells), a 64-channel neck,
+# BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m. Focal γ = 1, the
+# reference's value for its dense model.
 defaults:
   - override /data: synthetic
   - override /backbone: resnet18
@@ -34,14 +35,15 @@ model:
   optimizer:
     lr: 2.0e-3
   loss:
-    gamma: 2.0
+    gamma: 1.0
   sampler:
     bev_channels: 64
   neck:
     mid_channels: 128
+    out_channels: 64
   viz_every_n_val_steps: 20
 
 trainer:
-  max_epochs: 8
+  max_epochs: 9
   precision: bf16-mixed
   log_every_n_steps: 10

@@ -163,6 +163,10 @@ def test_dense_heads_shapes_and_no_feat_head() -> None:
     assert set(out) == {"seg", "center", "offset"}
     assert out["offset"].shape == (2, 2, 6, 7)
     assert 0 <= out["center"].min() and out["center"].max() <= 1
+    # hidden width follows the input width (the reference: 128 → 128) unless set
+    assert heads.heads["seg"][0].out_channels == 32
+    assert DenseHeads(32, 48).heads["offset"][0].out_channels == 48
+    assert DenseHeads().heads["center"][0].weight.shape == (128, 128, 3, 3)
 
 
 def _sites_reference(head, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -14,11 +14,14 @@ class DenseHeads(nn.Module):
     """Dense heads (3×3 conv, InstanceNorm2d, ReLU, 1×1 conv): seg logits, sigmoid centerness, offsets.
 
     The reference's ``feat`` head is left out: it feeds no loss and never receives a gradient (§9.2).
+    ``mid_channels`` defaults to ``in_channels``, as in the reference (128 → 128).
     """
 
-    def __init__(self, in_channels: int = 128, mid_channels: int = 128) -> None:
+    def __init__(self, in_channels: int = 128, mid_channels: int | None = None) -> None:
         super().__init__()
         self.in_channels = in_channels
+        mid_channels = in_channels if mid_channels is None else int(mid_channels)
+        self.mid_channels = mid_channels
         self.heads = nn.ModuleDict(
             {
                 name: nn.Sequential(

@@ -79,6 +79,7 @@ class DenseSampler(nn.Module):
         camera: projection of lattice points into the upright frame.
         compat: "clean" or "paper"; "paper" turns on the reference's random BEV flips (also at eval).
         bev_channels: width of the compressed BEV map and of the U-Net input/output (128 as the reference).
+        head_channels: hidden width of each head; None → ``bev_channels`` (the reference: 128).
         rand_flip: override the flip switch; None → on exactly under compat "paper".
     """
 
@@ -90,6 +91,7 @@ class DenseSampler(nn.Module):
         compat: str = "clean",
         bev_channels: int = 128,
         rand_flip: bool | None = None,
+        head_channels: int | None = None,
     ) -> None:
         super().__init__()
         if compat not in COMPAT_MODES:
@@ -107,7 +109,7 @@ class DenseSampler(nn.Module):
             nn.GELU(),
         )
         self.decoder = BEVUNet(bev_channels)
-        self.heads = DenseHeads(bev_channels)
+        self.heads = DenseHeads(bev_channels, head_channels)
 
     @classmethod
     def default_neck(cls, in_channels: tuple[int, int]) -> nn.Module:
