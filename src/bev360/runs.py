@@ -10,6 +10,7 @@ import functools
 import json
 import logging
 import math
+import os
 import subprocess
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -229,10 +230,12 @@ def to_float(value: Any) -> float | None:
 
 @rank_zero_only
 def write_metrics(path: str | Path, metrics: Mapping[str, Any]) -> Path:
-    """Write the run summary as indented JSON (rank 0 only)."""
+    """Write the run summary as indented JSON (rank 0 only), atomically: a reader (report, sweep) never sees half."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(dict(metrics), indent=2, sort_keys=False, default=str) + "\n")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(dict(metrics), indent=2, sort_keys=False, default=str) + "\n")
+    os.replace(tmp, path)
     return path
 
 
