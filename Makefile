@@ -10,17 +10,17 @@ DATA_DIR ?= data/synthetic
 FRAMES ?= 480
 SEED ?= 0
 PYTEST_ARGS ?=
-# Sweeps (see README "Sweeps and dashboards"). `make sweep`: the quickstart on a 50 × 50 lattice at 2 m,
-# 192 × 384 frames, 3 epochs, no test; the spec's enqueued γ = 0, 5, 2, 1 run first.
+# Sweeps (see README "Sweeps and dashboards"). `make sweep`: the quickstart at 192 × 384, 3 epochs, no test;
+# the spec's enqueued γ = 0, 5, 2, 1 run first (raise SWEEP_TRIALS to let TPE go on from there).
 SAMPLER ?= dense
 BACKBONE ?= resnet18
 GRID_ARGS ?=
 STUDY ?= gamma_quick
-SWEEP_TRIALS ?= 5
+SWEEP_TRIALS ?= 4
 SWEEP_WORKERS ?= 1
 SWEEP_ARGS ?=
 STORAGE ?= sqlite:///logs/optuna/$(STUDY).db
-QUICK_SWEEP ?= trainer.max_epochs=3 'data.image_size=[192,384]' model.lattice.rows=50 model.lattice.cols=50 model.lattice.resolution=2.0 test=false
+QUICK_SWEEP ?= trainer.max_epochs=3 'data.image_size=[192,384]' test=false
 RUNS ?= logs
 
 .PHONY: install test test-deps train data lint format clean help sweep sweep-grid report dashboard

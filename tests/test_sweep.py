@@ -230,6 +230,20 @@ def test_enqueued_parameters_run_first_once_even_across_resumes_and_extensions(t
     assert len(again.trials) == 4
 
 
+def test_an_enqueued_point_whose_trial_failed_is_retried_on_resume(tmp_path):
+    spec = sweep.spec_from_dict(spec_dict(enqueue=[{"model.loss.gamma": 0.5}, {"model.loss.gamma": 4.0}]))
+    plan = plan_for(tmp_path, spec=spec, n_trials=2)
+    # trial 0 (γ = 0.5) fails, as a crash or a bad config would; the sweep goes on with γ = 4 and a draw
+    first = sweep.run_sweep(plan, train_fn=flaky_train)
+    assert [(t.state, t.params["model.loss.gamma"]) for t in first.trials[:2]] == [
+        (TrialState.FAIL, 0.5),
+        (TrialState.COMPLETE, 4.0),
+    ]
+    resumed = sweep.run_sweep(plan_for(tmp_path, spec=spec, n_trials=3), train_fn=fake_train)
+    done = [t.params["model.loss.gamma"] for t in resumed.get_trials(states=(TrialState.COMPLETE,))]
+    assert 0.5 in done and done.count(4.0) == 1 and len(done) == 3
+
+
 def test_failed_trial_is_recorded_with_its_error_and_the_study_goes_on(tmp_path):
     study = sweep.run_sweep(plan_for(tmp_path, n_trials=2), train_fn=flaky_train)
     states = [t.state for t in study.trials]

@@ -14,5 +14,7 @@ grid: ${grid}
 image_size: null
 classes: [vehicle]
 shuffle_train: true
+# keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
+cache: false
 drop_last: false
 synthetic: null

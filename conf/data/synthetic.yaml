@@ -15,6 +15,8 @@ grid: ${grid}
 image_size: null
 classes: [vehicle]
 shuffle_train: true
+# keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
+cache: false
 drop_last: false
 # kwargs of bev360.data.synthetic.generate: the default set (synthetic.DEFAULT_FRAMES frames, seed 0)
 synthetic:

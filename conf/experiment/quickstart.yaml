@@ -21,6 +21,8 @@ data:
   image_size: [256, 512]
   num_workers: 1
   persistent_workers: true
+  # decode each frame once: later epochs come from memory (about 0.5 GB for the default set)
+  cache: true
 
 model:
   # The sampler works on a 100 × 100 lattice at 1 m with 4 heights; its outputs are upsampled ×2 to the

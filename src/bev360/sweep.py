@@ -16,8 +16,9 @@ Semantics:
   ``journal:<path>`` for several workers on one machine (file-locked journal); any SQLAlchemy URL, e.g.
   ``postgresql+psycopg2://user@host/db``, for workers on several machines. SQLite with ``--workers`` > 1 is
   refused: concurrent writers hit "database is locked".
-- The spec's ``enqueue`` list runs first, in order (Optuna's ``enqueue_trial``, skipped for parameter sets the
-  study already holds), so a short study still spans the range before the sampler takes over.
+- The spec's ``enqueue`` list runs first, in order (Optuna's ``enqueue_trial``), so a short study still spans the
+  range before the sampler takes over. A point is enqueued once per study; one whose trial failed is enqueued
+  again when the study resumes.
 - Trial ``n`` samples with ``seed + n``, so its parameters do not depend on how the study was split across
   calls or workers.
 """
@@ -475,9 +476,7 @@ def open_study(plan: SweepPlan, create: bool = True) -> optuna.Study:
             f"{plan.spec.source} says {plan.spec.direction}; use another --study name"
         )
     if create:
-        for params in plan.spec.enqueue:
-            # Skipped when a trial with these parameters is already in the study (resumes, other workers).
-            study.enqueue_trial(dict(params), skip_if_exists=True)
+        enqueue_missing(study, plan.spec.enqueue)
     if "overrides" not in study.user_attrs:
         study.set_user_attr("overrides", list(plan.overrides))
         study.set_user_attr("metric", plan.spec.metric)
@@ -487,6 +486,27 @@ def open_study(plan: SweepPlan, create: bool = True) -> optuna.Study:
             f"this call uses {list(plan.overrides)}: its trials are not comparable"
         )
     return study
+
+
+def enqueue_missing(study: optuna.Study, points: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Enqueue each parameter set the study does not hold yet; returns those enqueued.
+
+    A point counts as held by a waiting, running, complete or pruned trial; a point whose trial FAILED is
+    enqueued again, so an interrupted or crashed start-up trial is retried when the study resumes.
+    """
+    held = []
+    for trial in study.get_trials(deepcopy=False):
+        if trial.state != TrialState.FAIL:
+            held.append(dict(trial.params) or dict(trial.system_attrs.get("fixed_params", {})))
+    added = []
+    for point in points:
+        point = dict(point)
+        if any(all(h.get(k) == v for k, v in point.items()) for h in held):
+            continue
+        study.enqueue_trial(point)
+        held.append(point)
+        added.append(point)
+    return added
 
 
 def finished_trials(study: optuna.Study) -> list[FrozenTrial]:

@@ -82,6 +82,26 @@ def test_image_size_resizes_image_only(root):
     np.testing.assert_array_equal(item["bev_seg"].numpy(), rasterize_labels(frame_objects(2))["bev_seg"])
 
 
+def test_cache_serves_identical_items_from_memory_after_the_first_load(root):
+    plain = Dur360BEVDataset(root, split="all", image_size=(8, 16))
+    cached = Dur360BEVDataset(root, split="all", image_size=(8, 16), cache=True)
+    first = [cached[i] for i in range(len(cached))]
+    lay = L.Layout(root)
+    for i in range(len(cached)):  # the files are gone: later epochs must not need them
+        lay.image_path(L.stem(i)).unlink()
+        lay.label_path(L.stem(i)).unlink()
+    for i, item in enumerate(first):
+        again = cached[i]
+        for key in ("image", "bev_seg", "center", "offset", "boxes"):
+            torch.testing.assert_close(again[key], item[key], rtol=0, atol=0)
+        assert again["stem"] == L.stem(i) and again["image"].dtype == torch.float32
+        # a consumer scribbling on its image does not reach the cache
+        again["image"].zero_()
+        assert cached[i]["image"].max() > 0
+    with pytest.raises(DatasetFormatError, match="label file is missing"):
+        plain[0]  # without the cache, the missing files are read (and named)
+
+
 def test_lidar_is_never_read_unless_asked(tmp_path):
     root = write_dataset(tmp_path, n_frames=3, val=(0, 1), lidar=True)
     lay = L.Layout(root)

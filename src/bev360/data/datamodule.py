@@ -42,6 +42,7 @@ class Dur360BEVDataModule(pl.LightningDataModule):
         drop_last: bool = False,
         synthetic: Mapping[str, Any] | None = None,
         grid: BEVGrid | Mapping[str, Any] | None = None,
+        cache: bool = False,
     ) -> None:
         super().__init__()
         if batch_size <= 0:
@@ -67,6 +68,7 @@ class Dur360BEVDataModule(pl.LightningDataModule):
             "image_size": None if image_size is None else tuple(int(v) for v in image_size),
             "classes": tuple(classes),
             "grid": grid,
+            "cache": bool(cache),
         }
         self.train_set: Dur360BEVDataset | None = None
         self.val_set: Dur360BEVDataset | None = None

@@ -51,6 +51,12 @@ class Dur360BEVDataset(Dataset):
     (N, 7) vehicle boxes; ``stem`` str; ``index`` int (position in the sorted stem list, the split-pickle
     index); ``points`` float32 (N, 9) if ``load_lidar``; ``oxts`` float64 (6,) if ``load_oxts`` (float64 keeps
     GPS precision, §6.14).
+
+    ``cache=True`` keeps every item after its first load (the resized image as uint8, the targets as rasterised)
+    and serves later epochs from memory: for small sets (the synthetic default needs about 1 MB per frame at
+    256 × 512) on machines where decoding competes with training for the cores. Each loader worker holds the
+    items it loaded, so pair it with ``persistent_workers``. Items share their cached tensors: do not modify
+    them in place.
     """
 
     def __init__(
@@ -64,6 +70,7 @@ class Dur360BEVDataset(Dataset):
         classes: Sequence[str] = ("vehicle",),
         image_size: Sequence[int] | None = None,
         grid: BEVGrid | Mapping[str, Any] | None = None,
+        cache: bool = False,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
@@ -83,6 +90,8 @@ class Dur360BEVDataset(Dataset):
         self.target_mode = target_mode
         self.image_size = _as_image_size(image_size)
         self.grid = _as_grid(grid)
+        self.cache = bool(cache)
+        self._items: dict[int, dict[str, Any]] = {}
 
         self.stems = L.check_layout(
             self.layout.root,
@@ -107,17 +116,27 @@ class Dur360BEVDataset(Dataset):
         return int(self.indices.size)
 
     def _load_image(self, stem: str) -> torch.Tensor:
+        """(3, H, W) uint8, upright, resized to ``image_size``."""
         img = raw_to_upright(L.read_image(self.layout.image_path(stem)))
         if self.image_size is not None:
             h, w = self.image_size
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         n = len(self)
         if not -n <= i < n:
             raise IndexError(f"item {i} out of range for the {self.split!r} split of {n} frames")
         index = int(self.indices[i])
+        item = self._items.get(index) if self.cache else None
+        if item is None:
+            item = self._load(index)
+            if self.cache:
+                self._items[index] = item
+        return {**item, "image": item["image"].float().div_(255.0)}
+
+    def _load(self, index: int) -> dict[str, Any]:
+        """Frame ``index`` of the sorted stems, image still uint8."""
         stem = self.stems[index]
         objects = L.read_labels(self.layout.label_path(stem))
         targets = rasterize_labels(objects, mode=self.target_mode, classes=self.classes, grid=self.grid)
