@@ -89,6 +89,27 @@ def test_ratio_of_sums_matches_numpy() -> None:
         assert out[name].item() == pytest.approx(value, rel=1e-6)
 
 
+def test_precision_and_recall_per_range_match_numpy() -> None:
+    batches = _random_batches(4, seed=3)
+    metric = RangeIoU(grid=SMALL)
+    for logits, target in batches:
+        metric.update(logits, target)
+    rates = metric.rates()
+    assert set(rates) == {f"{k}_{r}" for k in ("precision", "recall") for r in (100, 50, 20)}
+    for name, s in SMALL_CROPS.items():
+        r = name.removeprefix("iou_")
+        p = np.concatenate([lg.numpy()[:, 0, s, s] > 0 for lg, _ in batches])
+        t = np.concatenate([tg.numpy()[:, 0, s, s] > 0.5 for _, tg in batches])
+        tp = np.logical_and(p, t).sum()
+        assert rates[f"precision_{r}"].item() == pytest.approx(tp / p.sum(), rel=1e-6)
+        assert rates[f"recall_{r}"].item() == pytest.approx(tp / t.sum(), rel=1e-6)
+        assert 0.05 < tp / p.sum() < 0.95 and 0.05 < tp / t.sum() < 0.95
+    # nothing predicted, nothing labelled: 0, not NaN
+    empty = RangeIoU(grid=SMALL)
+    empty.update(torch.full((1, 1, 40, 40), -5.0), torch.zeros(1, 1, 40, 40))
+    assert all(v.item() == 0.0 for v in empty.rates().values())
+
+
 def test_ratio_of_sums_differs_from_mean_of_batch_ious() -> None:
     metric = RangeIoU(ranges_m=(100,), grid=SMALL)
     # Batch 1: one perfect cell (IoU 1). Batch 2: 9 cells predicted, none labelled (IoU 0).
@@ -201,7 +222,7 @@ def test_bad_construction_raises() -> None:
 
 def test_states_are_int64_sums() -> None:
     metric = RangeIoU(grid=SMALL)
-    for name in ("intersection", "union", "last_intersection", "last_union"):
+    for name in ("intersection", "union", "last_intersection", "last_union", "predicted", "labelled"):
         assert getattr(metric, name).dtype == torch.int64
 
 

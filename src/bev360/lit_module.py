@@ -212,10 +212,12 @@ class BEVLitModule(L.LightningModule):
         self.test_iou.update(out["seg"].float(), batch["bev_seg"])
 
     def on_test_epoch_end(self) -> None:
-        """Log the test IoUs, efficiency score and parameter count."""
+        """Log the test IoUs, per-range precision and recall, efficiency score and parameter count."""
         ious = self.test_iou.compute()
+        rates = self.test_iou.rates()
         self.test_iou.reset()
         metrics = {f"test/{name}": float(ious[name]) for name in self.iou_names}
+        metrics.update({f"test/{name}": float(v) for name, v in rates.items()})
         metrics.update(self._efficiency("test", metrics))
         self.log_dict(metrics, sync_dist=False)
 

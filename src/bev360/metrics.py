@@ -72,7 +72,7 @@ class RangeIoU(Metric):
         self.eps = float(eps)
         n = len(self.ranges_m)
         # int64 sums: 1,640 frames × 40,000 cells would already overflow float32's exact-integer range.
-        for name in ("intersection", "union", "last_intersection", "last_union"):
+        for name in ("intersection", "union", "last_intersection", "last_union", "predicted", "labelled"):
             self.add_state(name, default=torch.zeros(n, dtype=torch.long), dist_reduce_fx="sum")
 
     def _check_inputs(self, logits: Tensor, target: Tensor) -> None:
@@ -103,6 +103,8 @@ class RangeIoU(Metric):
         inter, union = inter.to(self.intersection), union.to(self.union)
         self.intersection += inter
         self.union += union
+        self.predicted += torch.stack([pred[..., rs, cs].sum() for rs, cs in self.crops]).to(self.predicted)
+        self.labelled += torch.stack([gt[..., rs, cs].sum() for rs, cs in self.crops]).to(self.labelled)
         self.last_intersection = inter
         self.last_union = union
 
@@ -114,6 +116,19 @@ class RangeIoU(Metric):
         inter, union = inter.double(), union.double()
         iou = torch.where(union > 0, inter / (self.eps + union), torch.zeros_like(inter)).float()
         return {name: iou[i] for i, name in enumerate(self.names)}
+
+
+    def rates(self) -> dict[str, Tensor]:
+        """{"precision_<range>": ΣI / Σpredicted, "recall_<range>": ΣI / Σlabelled}: which side of the IoU a
+        range loses on (0 where nothing was predicted / labelled). Each frame counts once, in every compat mode.
+        """
+        inter = self.intersection.double()
+        out = {}
+        for key, denom in (("precision", self.predicted), ("recall", self.labelled)):
+            denom = denom.double()
+            value = torch.where(denom > 0, inter / denom.clamp_min(1), torch.zeros_like(inter)).float()
+            out.update({f"{key}_{int(r)}": value[i] for i, r in enumerate(self.ranges_m)})
+        return out
 
 
 def eff_score(iou_100: float, params_m: float) -> float:
