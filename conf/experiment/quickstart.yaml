@@ -2,8 +2,8 @@
 # CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler.
 # Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, a sampler
 # lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's cells), a 64-channel neck,
-# BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m. Focal γ = 1, the
-# reference's value for its dense model.
+# BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m. Focal γ = 5: in
+# `make sweep` (3-epoch trials of this run) γ = 5 beat 2, 1 and 0 at every range; the reference's dense γ is 1.
 defaults:
   - override /data: synthetic
   - override /backbone: resnet18
@@ -37,7 +37,7 @@ model:
   optimizer:
     lr: 2.0e-3
   loss:
-    gamma: 1.0
+    gamma: 5.0
   sampler:
     bev_channels: 64
   neck:

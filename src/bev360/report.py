@@ -885,7 +885,10 @@ def _pictures_html(records: Sequence[Mapping[str, Any]], limit: int, issues: lis
         )
     if not figures:
         return '<p class="empty">No BEV pictures recorded (metrics.json key <code>bev_picture</code>).</p>'
-    legend = "<p>Red: prediction, green: ground truth, yellow: both (true positive).</p>"
+    legend = (
+        "<p>Each picture (bev360.viz): input frame | ground truth | P(vehicle) | overlay of true positives "
+        "(green), false positives (red) and misses (blue).</p>"
+    )
     return legend + '<div class="pictures">' + "".join(figures) + "</div>"
 
 
