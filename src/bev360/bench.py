@@ -31,9 +31,10 @@ from torch.utils.flop_counter import FlopCounterMode
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.metrics import count_parameters
 from bev360.models.net import BEVNet, build_net
+from bev360.runs import CONFIG_DIR
 
-#: conf/ of the repository (src layout: src/bev360/bench.py → repository root two levels up).
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+#: The Hydra config tree (conf/ of the repository or of the installed wheel).
+CONF_DIR = CONFIG_DIR
 PRECISIONS = ("fp32", "bf16")
 #: Defaults of the ``bench.*`` options.
 BENCH_DEFAULTS: dict[str, Any] = {

@@ -22,8 +22,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from bev360.metrics import count_parameters
 
-#: The Hydra config tree, next to src/ in the repository (editable install).
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "conf"
+def _shipped_dir(name: str) -> Path:
+    """``conf`` / ``sweeps``: the repository's folder in a checkout (editable install), else the wheel's copy."""
+    here = Path(__file__).resolve().parent
+    checkout = here.parents[1] / name
+    return checkout if checkout.is_dir() and (here.parent.name == "src") else here / name
+
+
+#: The Hydra config tree: conf/ of the repository, or bev360/conf of an installed wheel.
+CONFIG_DIR = _shipped_dir("conf")
+#: Study specs: sweeps/ of the repository, or bev360/sweeps of an installed wheel.
+SWEEPS_DIR = _shipped_dir("sweeps")
 METRICS_FILE = "metrics.json"
 
 F = TypeVar("F", bound=Callable[..., Any])

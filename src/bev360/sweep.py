@@ -47,12 +47,10 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from optuna.trial import FrozenTrial, TrialState
 from optuna_integration import PyTorchLightningPruningCallback
 
-from bev360.runs import CONFIG_DIR, METRICS_FILE, resolved_config
+from bev360.runs import CONFIG_DIR, METRICS_FILE, SWEEPS_DIR, resolved_config
 
 log = logging.getLogger(__name__)
 
-#: Study specs shipped with the repository.
-SWEEPS_DIR = CONFIG_DIR.parent / "sweeps"
 DEFAULT_SPEC = SWEEPS_DIR / "gamma_optuna.yaml"
 DEFAULT_ENTRY = "bev360.train:train"
 #: Numbers of a finished run copied into each trial's user attributes (from its metrics.json).
