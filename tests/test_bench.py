@@ -49,6 +49,16 @@ def test_run_bench_with_timing_fp32_and_bf16() -> None:
     assert "bf16" in format_table(res)
 
 
+@pytest.mark.slow
+def test_training_step_is_timed_on_the_output_grid_of_a_coarser_lattice() -> None:
+    torch.manual_seed(0)
+    coarse = BEVGrid(rows=20, cols=20, resolution=5.0, heights=(-0.875, 1.625))
+    net = BEVNet(Backbone("resnet18"), functools.partial(DenseSampler), grid=coarse, out_grid=SMALL)
+    res = run_bench(net, image_size=(32, 64), batch=1, device="cpu", precisions=["bf16"], repeats=1, warmup=0)
+    assert res["grid"] == [40, 40] and res["lattice"] == [20, 20]
+    assert res["timing"]["bf16"]["train_step_s_median"] > 0
+
+
 def test_bench_args_split_and_validated() -> None:
     opts, overrides = split_bench_args(
         ["experiment=quickstart", "bench.timing=false", "bench.precisions=[bf16]"]

@@ -1,6 +1,6 @@
 # @package _global_
 # CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler.
-# Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 256×512 frames, a sampler
+# Sized for 2 CPU cores (bf16 autocast: several times faster on CPUs with AMX): 320×640 frames, a sampler
 # lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's cells), a 64-channel neck,
 # BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m. Focal γ = 5: in
 # `make sweep` (3-epoch trials of this run) γ = 5 beat 2, 1 and 0 at every range; the reference's dense γ is 1.
@@ -18,7 +18,7 @@ seed: 0
 
 data:
   batch_size: 4
-  image_size: [256, 512]
+  image_size: [320, 640]
   num_workers: 1
   persistent_workers: true
   # decode each frame once: later epochs come from memory (about 0.5 GB for the default set)

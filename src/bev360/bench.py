@@ -81,7 +81,8 @@ def run_bench(
     net.to(dev)
     if loss_fn is not None:
         loss_fn.to(dev)
-    rows, cols = net.grid.rows, net.grid.cols
+    # outputs (and so the loss's targets) live on the output grid; the sampler may work on a coarser lattice
+    rows, cols = net.out_grid.rows, net.out_grid.cols
 
     parts = net.param_breakdown()
     total = count_parameters(net)
@@ -90,6 +91,7 @@ def run_bench(
         "device": _device_name(dev),
         "image_size": [h, w],
         "grid": [rows, cols],
+        "lattice": [net.grid.rows, net.grid.cols],
         "batch": batch,
         "params": total,
         "params_m": total / 1e6,
