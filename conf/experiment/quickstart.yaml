@@ -21,7 +21,7 @@ data:
   image_size: [320, 640]
   num_workers: 1
   persistent_workers: true
-  # decode each frame once: later epochs come from memory (about 0.5 GB for the default set)
+  # decode each frame once: later epochs come from memory (about 0.6 GB for the default set at 320 × 640)
   cache: true
 
 model:
