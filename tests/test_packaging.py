@@ -23,7 +23,9 @@ def test_every_python_package_and_config_group_is_listed_for_the_wheel():
     src = REPO / "src"
     python = {".".join(p.parent.relative_to(src).parts) for p in src.rglob("__init__.py")}
     groups = {"bev360.conf"} | {f"bev360.conf.{d.name}" for d in (REPO / "conf").iterdir() if d.is_dir()}
-    assert listed == python | groups | {"bev360.sweeps"}, "update [tool.setuptools] packages in pyproject.toml"
+    assert listed == python | groups | {"bev360.sweeps"}, (
+        "update [tool.setuptools] packages in pyproject.toml"
+    )
 
 
 def test_config_and_spec_folders_map_to_the_repository_ones():

@@ -144,7 +144,10 @@ def test_repository_spec_searches_gamma_with_tpe_and_median_pruning():
         ({"n_trials": 0}, "positive integer"),
         ({"enqueue": {"model.loss.gamma": 1.0}}, "enqueue must be a list"),
         ({"enqueue": [{"model.loss.alpha": 1.0}]}, "enqueue[0]: ['model.loss.alpha'] are not searched"),
-        ({"enqueue": [{"model.loss.gamma": 1.0}, {"model.loss.gamma": 7.0}]}, "enqueue[1]: model.loss.gamma=7.0"),
+        (
+            {"enqueue": [{"model.loss.gamma": 1.0}, {"model.loss.gamma": 7.0}]},
+            "enqueue[1]: model.loss.gamma=7.0",
+        ),
         ({"enqueue": [{}]}, "enqueue[0] must be a non-empty mapping"),
     ],
 )

@@ -117,7 +117,6 @@ class RangeIoU(Metric):
         iou = torch.where(union > 0, inter / (self.eps + union), torch.zeros_like(inter)).float()
         return {name: iou[i] for i, name in enumerate(self.names)}
 
-
     def rates(self) -> dict[str, Tensor]:
         """{"precision_<range>": ΣI / Σpredicted, "recall_<range>": ΣI / Σlabelled}: which side of the IoU a
         range loses on (0 where nothing was predicted / labelled). Each frame counts once, in every compat mode.

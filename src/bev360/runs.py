@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from bev360.metrics import count_parameters
 
+
 def _shipped_dir(name: str) -> Path:
     """``conf`` / ``sweeps``: the repository's folder in a checkout (editable install), else the wheel's copy."""
     here = Path(__file__).resolve().parent

@@ -263,9 +263,7 @@ def _param_from_dict(name: str, node: Any, source: str) -> ParamSpec:
     )
 
 
-def _enqueue_from_list(
-    node: Any, params: Sequence[ParamSpec], source: str
-) -> tuple[dict[str, Any], ...]:
+def _enqueue_from_list(node: Any, params: Sequence[ParamSpec], source: str) -> tuple[dict[str, Any], ...]:
     """Check the spec's ``enqueue`` list: each entry sets searched parameters to values inside their range."""
     if node is None:
         return ()
@@ -281,7 +279,9 @@ def _enqueue_from_list(
             raise SweepSpecError(f"{where} must be a non-empty mapping of searched parameters to values")
         unknown = sorted(set(entry) - set(by_name))
         if unknown:
-            raise SweepSpecError(f"{where}: {unknown} are not searched parameters; params are {sorted(by_name)}")
+            raise SweepSpecError(
+                f"{where}: {unknown} are not searched parameters; params are {sorted(by_name)}"
+            )
         for name, value in entry.items():
             param = by_name[name]
             if param.kind == "categorical":
@@ -292,10 +292,10 @@ def _enqueue_from_list(
                 or not isinstance(value, int | float)
                 or not param.low <= value <= param.high
             ):
-                raise SweepSpecError(f"{where}: {name}={value!r} must be a number in [{param.low}, {param.high}]")
-        entries.append(
-            {k: (float(v) if by_name[k].kind == "float" else v) for k, v in entry.items()}
-        )
+                raise SweepSpecError(
+                    f"{where}: {name}={value!r} must be a number in [{param.low}, {param.high}]"
+                )
+        entries.append({k: (float(v) if by_name[k].kind == "float" else v) for k, v in entry.items()})
     return tuple(entries)
 
 
