@@ -19,16 +19,17 @@ from bev360.runs import (
     CONFIG_DIR,
     METRICS_FILE,
     RankedLogger,
+    float_metrics,
     git_revision,
     instantiate_callbacks,
     instantiate_loggers,
+    model_fields,
     null_group_overrides,
     plain,
     print_summary,
     resolve_ckpt_path,
     seed_run,
     task_wrapper,
-    to_float,
     write_metrics,
 )
 
@@ -110,7 +111,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
             "evaluating on several processes: DistributedSampler may repeat frames of an uneven split"
         )
     trainer.test(model, datamodule=datamodule)
-    test = {k: v for k, v in ((k, to_float(v)) for k, v in trainer.callback_metrics.items()) if v is not None}
+    test = float_metrics(trainer.callback_metrics)
 
     stored = checkpoint.get(CONFIG_KEY) or {}
     choices = stored.get(CHOICES_KEY) or {}
@@ -124,11 +125,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "eff_score": test.get("test/eff_score"),
         "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
         "experiment": choices.get("experiment"),
-        "backbone": choices.get("backbone") or getattr(model.net.backbone, "name", None),
-        "sampler": choices.get("sampler") or type(model.net.sampler).__name__,
-        "loss": getattr(model.loss, "seg", None),
-        "gamma": getattr(model.loss, "gamma", None),
-        "compat": getattr(model, "compat", None),
+        **model_fields(model, choices),
         "seed": seed,
         "train_seed": stored.get("seed"),
         "steps": int(checkpoint.get("global_step", 0)),

@@ -227,6 +227,27 @@ def plain(value: Any) -> Any:
     return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
 
 
+def float_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Logged metrics (tensors or numbers) as floats, dropping absent and non-finite ones."""
+    return {k: v for k, v in ((k, to_float(v)) for k, v in metrics.items()) if v is not None}
+
+
+def model_fields(model: Any, choices: Mapping[str, str]) -> dict[str, Any]:
+    """The parts of a BEVLitModule a run summary names: sampler, backbone, loss, γ and compat mode.
+
+    Group options chosen on the command line (``choices``) win; otherwise the names come from the modules.
+    """
+    net = getattr(model, "net", None)
+    loss = getattr(model, "loss", None)
+    return {
+        "sampler": choices.get("sampler") or type(getattr(net, "sampler", None)).__name__,
+        "backbone": choices.get("backbone") or getattr(getattr(net, "backbone", None), "name", None),
+        "loss": getattr(loss, "seg", None),
+        "gamma": getattr(loss, "gamma", None),
+        "compat": getattr(model, "compat", None),
+    }
+
+
 def to_float(value: Any) -> float | None:
     """A logged metric (tensor or number) as a float; None when absent or not finite."""
     if value is None:
@@ -286,9 +307,7 @@ def log_hyperparameters(cfg: DictConfig, model: L.LightningModule, loggers: list
     if not loggers:
         return
     params: dict[str, Any] = {
-        key: OmegaConf.to_container(cfg[key], resolve=True)
-        if isinstance(cfg.get(key), DictConfig)
-        else cfg.get(key)
+        key: _resolve(cfg, key)
         for key in ("model", "data", "trainer", "callbacks", "compat", "grid", "camera")
         if key in cfg
     }

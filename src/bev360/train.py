@@ -19,11 +19,13 @@ from bev360.runs import (
     CONFIG_DIR,
     METRICS_FILE,
     RankedLogger,
+    float_metrics,
     git_revision,
     hydra_choices,
     instantiate_callbacks,
     instantiate_loggers,
     log_hyperparameters,
+    model_fields,
     null_group_overrides,
     plain,
     print_summary,
@@ -31,7 +33,6 @@ from bev360.runs import (
     resolved_config,
     seed_run,
     task_wrapper,
-    to_float,
     write_metrics,
 )
 
@@ -69,7 +70,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     paths: dict[str, str | None] = {"checkpoint": None, "best_checkpoint": None}
     if cfg.get("train", True):
         trainer.fit(model, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=True)
-        val_metrics = _floats(trainer.callback_metrics)
+        val_metrics = float_metrics(trainer.callback_metrics)
         # Read now: testing a checkpoint restores the callback state stored in it, with older paths.
         callback = trainer.checkpoint_callback
         paths["checkpoint"] = getattr(callback, "last_model_path", "") or None
@@ -83,7 +84,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
                 "no best checkpoint (no ModelCheckpoint, or nothing saved): testing the current weights"
             )
         trainer.test(model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True)
-        test_metrics = _floats(trainer.callback_metrics)
+        test_metrics = float_metrics(trainer.callback_metrics)
 
     summary = run_summary(cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start)
     summary.update(paths)
@@ -105,10 +106,6 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "summary": summary,
     }
     return metrics, objects
-
-
-def _floats(metrics: dict[str, Any]) -> dict[str, float]:
-    return {k: v for k, v in ((k, to_float(v)) for k, v in metrics.items()) if v is not None}
 
 
 def _best_checkpoint(trainer: L.Trainer) -> str | None:
@@ -159,8 +156,6 @@ def run_summary(
     headline = {name: source.get(f"{stage}/{name}") for name in ("iou_100", "iou_50", "iou_20")}
     params_m = getattr(model, "params_m", None)
     choices = hydra_choices()
-    net = getattr(model, "net", None)
-    loss = getattr(model, "loss", None)
     pictures = [c for c in trainer.callbacks if isinstance(c, BEVPictureLogger)]
     picture = pictures[0].last_path if pictures else None
     return {
@@ -172,12 +167,8 @@ def run_summary(
         "eff_score": source.get(f"{stage}/eff_score"),
         "val": {k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
         "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
-        "sampler": choices.get("sampler") or type(getattr(net, "sampler", None)).__name__,
-        "backbone": choices.get("backbone") or getattr(getattr(net, "backbone", None), "name", None),
-        "neck": type(getattr(net, "neck", None)).__name__,
-        "loss": getattr(loss, "seg", None),
-        "gamma": getattr(loss, "gamma", None),
-        "compat": getattr(model, "compat", None),
+        **model_fields(model, choices),
+        "neck": type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         "seed": cfg.get("seed"),
         "steps": int(trainer.global_step),
         "epochs": int(trainer.current_epoch),
