@@ -22,6 +22,9 @@ grid:
 
 model:
   viz_every_n_val_steps: 1
+  # the sampler works on the smoke grid itself, whatever lattice an experiment chose: 6,400 cells leave room for
+  # the coarse/fine sampler's 2,500 + 2,500 pillars
+  lattice_stride: 1
 
 trainer:
   max_epochs: 1

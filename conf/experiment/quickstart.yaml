@@ -25,15 +25,11 @@ data:
   cache: true
 
 model:
-  # The sampler works on a 100 × 100 lattice at 1 m with 4 heights; its outputs are upsampled ×2 to the
-  # benchmark's 200 × 200 grid at 0.5 m, on which the targets are rasterised and the IoUs measured.
-  lattice:
-    _target_: bev360.geometry.BEVGrid
-    rows: 100
-    cols: 100
-    resolution: 1.0
-    # metres below the camera: the four middle heights of the reference's eight
-    heights: [-0.875, 0.375, 1.625, 2.875]
+  # The sampler works on the grid coarsened ×2 (100 × 100 cells at 1 m) with 4 heights; its outputs are upsampled
+  # ×2 to the benchmark's 200 × 200 grid at 0.5 m, on which the targets are rasterised and the IoUs measured.
+  lattice_stride: 2
+  # metres below the camera: the four middle heights of the reference's eight
+  lattice_heights: [-0.875, 0.375, 1.625, 2.875]
   optimizer:
     lr: 2.0e-3
   loss:

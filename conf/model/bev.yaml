@@ -10,8 +10,11 @@ scheduler_interval: step
 # OneCycle total = estimated optimizer steps + this (null: 100 under compat paper, as the reference; else 0)
 scheduler_extra_steps: null
 grid: ${grid}
-# the sampler's lattice when coarser than grid (outputs are upsampled to grid); null = grid
-lattice: null
+# The sampler's lattice: `grid` coarsened by this whole factor (its outputs are upsampled back to `grid`, where
+# targets and IoUs live); relative, so it holds on any grid, e.g. the smaller one of `debug=smoke`.
+lattice_stride: 1
+# heights of the sampler's pillars (metres below the camera); null = grid.heights
+lattice_heights: null
 camera: ${camera}
 
 optimizer:

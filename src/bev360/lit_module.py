@@ -47,8 +47,10 @@ class BEVLitModule(L.LightningModule):
         channels_last: NHWC memory format for the network and its input (faster convolutions on CPU and GPU).
         scheduler_interval: "step" or "epoch".
         scheduler_extra_steps: added to the derived OneCycle ``total_steps``; None → 100 under "paper", else 0.
-        lattice: the sampler's BEV lattice when coarser than ``grid`` (same square, resolution a whole multiple);
-            its outputs are upsampled to ``grid``, so targets and IoUs stay on ``grid``. None → ``grid``.
+        lattice_stride: the sampler works on ``grid`` coarsened by this whole factor (``BEVGrid.coarsened``); its
+            outputs are upsampled back to ``grid``, so targets and IoUs stay on ``grid``. 1 → ``grid`` itself.
+            Relative to ``grid``, so it holds for any grid (e.g. the smaller one of ``debug=smoke``).
+        lattice_heights: the heights of the sampler's pillars; None → ``grid.heights``.
     """
 
     def __init__(
@@ -67,7 +69,8 @@ class BEVLitModule(L.LightningModule):
         channels_last: bool = True,
         scheduler_interval: str = "step",
         scheduler_extra_steps: int | None = None,
-        lattice: BEVGrid | None = None,
+        lattice_stride: int = 1,
+        lattice_heights: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         if compat not in COMPAT_MODES:
@@ -88,7 +91,7 @@ class BEVLitModule(L.LightningModule):
             )
         grid = grid if grid is not None else BEVGrid()
         camera = camera if camera is not None else DualFisheyeCamera()
-        lattice = lattice if lattice is not None else grid
+        lattice = grid.coarsened(lattice_stride, lattice_heights)
         ranges = tuple(float(r) for r in ranges_m)
         # Only plain values: checkpoints then load with torch.load(weights_only=True).
         self.save_hyperparameters(

@@ -53,6 +53,26 @@ class BEVGrid:
         """Half-extent (forward, lateral) in metres: ±50 m for the default grid."""
         return (self.rows * self.resolution / 2.0, self.cols * self.resolution / 2.0)
 
+    def coarsened(self, stride: int = 1, heights: Sequence[float] | None = None) -> BEVGrid:
+        """The grid over the same square with cells ``stride`` times larger (and other heights, if given).
+
+        A model's sampling lattice: its outputs are upsampled ×``stride`` back to this grid.
+        """
+        if isinstance(stride, bool) or int(stride) != stride or stride < 1:
+            raise ValueError(f"lattice stride must be a whole number >= 1, got {stride!r}")
+        stride = int(stride)
+        if self.rows % stride or self.cols % stride:
+            raise ValueError(
+                f"lattice stride {stride} does not divide the {self.rows}×{self.cols} grid: choose a stride that "
+                f"divides both rows and cols"
+            )
+        return BEVGrid(
+            rows=self.rows // stride,
+            cols=self.cols // stride,
+            resolution=self.resolution * stride,
+            heights=self.heights if heights is None else heights,
+        )
+
     # ------------------------------------------------------------------ conversions
     def metric_to_pixel(self, x, y):
         """LiDAR-frame (x, y) metres → continuous (row, col); works on floats, numpy arrays and tensors."""

@@ -51,17 +51,25 @@ class UpsampleConcatNeck(nn.Module):
 
 
 class AGPNeck(nn.Module):
-    """Coarse/fine neck: concat [f8, up(f16)] → two 3×3 conv-IN-ReLU at 128 → 1×1 128 → 128 with bias."""
+    """Coarse/fine neck: concat [f8, up(f16)] → two 3×3 conv-IN-ReLU at ``mid_channels`` → 1×1 to ``out_channels``
+    with bias (the reference: 128 → 128 → 128).
 
-    def __init__(self, in_channels: Sequence[int], out_channels: int = 128) -> None:
+    ``mid_channels`` and ``out_channels`` mean what they mean for ``UpsampleConcatNeck``, so an experiment that sets
+    the neck's widths works with either neck; None for ``mid_channels`` → ``out_channels`` (the reference).
+    """
+
+    def __init__(
+        self, in_channels: Sequence[int], mid_channels: int | None = None, out_channels: int = 128
+    ) -> None:
         super().__init__()
+        mid = out_channels if mid_channels is None else int(mid_channels)
         self.in_channels = (int(in_channels[0]), int(in_channels[1]))
         self.out_channels = out_channels
         self.convs = nn.Sequential(
-            *_conv_in_relu(sum(self.in_channels), out_channels),
-            *_conv_in_relu(out_channels, out_channels),
+            *_conv_in_relu(sum(self.in_channels), mid),
+            *_conv_in_relu(mid, mid),
         )
-        self.tail = nn.Conv2d(out_channels, out_channels, 1, bias=True)
+        self.tail = nn.Conv2d(mid, out_channels, 1, bias=True)
 
     def forward(self, feats: Sequence[Tensor]) -> Tensor:
         """[f8 (B, C8, h, w), f16 (B, C16, h/2, w/2)] → (B, out_channels, h, w)."""

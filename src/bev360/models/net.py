@@ -119,7 +119,8 @@ def build_net(
 ) -> BEVNet:
     """Build a BEVNet from the Hydra ``model`` node (``backbone``, ``sampler`` partial, optional ``neck``).
 
-    A ``model.lattice`` coarser than ``grid`` becomes the sampler's lattice, upsampled to ``grid`` (as in training).
+    ``model.lattice_stride`` / ``model.lattice_heights`` give the sampler's lattice (``grid`` coarsened), whose
+    outputs are upsampled to ``grid``, as in training.
     """
     for key in ("backbone", "sampler"):
         if _get(model_cfg, key) is None:
@@ -128,17 +129,17 @@ def build_net(
         grid = _instantiate(grid)
     if camera is not None and not isinstance(camera, DualFisheyeCamera):
         camera = _instantiate(camera)
-    lattice = _get(model_cfg, "lattice")
-    if lattice is not None and not isinstance(lattice, BEVGrid):
-        lattice = _instantiate(lattice)
+    grid = grid if grid is not None else BEVGrid()
+    stride = _get(model_cfg, "lattice_stride")
+    lattice = grid.coarsened(1 if stride is None else stride, _get(model_cfg, "lattice_heights"))
     neck_cfg = _get(model_cfg, "neck")
     return BEVNet(
         backbone=_instantiate(_get(model_cfg, "backbone")),
         sampler=_instantiate(_get(model_cfg, "sampler")),
         neck=None if neck_cfg is None else _instantiate(neck_cfg),
-        grid=lattice if lattice is not None else grid,
+        grid=lattice,
         camera=camera,
-        out_grid=grid if lattice is not None else None,
+        out_grid=grid,
     )
 
 

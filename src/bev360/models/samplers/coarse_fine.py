@@ -180,7 +180,8 @@ class CoarseFineSampler(nn.Module):
         fine_window: side of the square window dilating each anchor (odd).
         embed, embed_freqs: add the Fourier coordinate embedding with that many frequencies per axis.
         mid_channels: width of the U-Net's first level (64).
-        out_channels: width of the pillar features, U-Net input/output and heads (128).
+        bev_channels: width of the pillar features, U-Net input/output and heads (128 as the reference); the
+            dense sampler's parameter of the same name sets the same width there.
         conv_mode, dense_threshold: how the finest U-Net levels and the heads compute ("auto", "gather", "dense").
     """
 
@@ -197,7 +198,7 @@ class CoarseFineSampler(nn.Module):
         embed: bool = True,
         embed_freqs: int = 8,
         mid_channels: int = 64,
-        out_channels: int = 128,
+        bev_channels: int = 128,
         conv_mode: str = "auto",
         dense_threshold: float = DENSE_THRESHOLD,
     ) -> None:
@@ -242,18 +243,18 @@ class CoarseFineSampler(nn.Module):
 
         self.embedding = FourierEmbedding(self.in_channels, embed_freqs) if embed else None
         self.height_mlp = nn.Sequential(
-            nn.Linear(self.in_channels * n_h, out_channels),
+            nn.Linear(self.in_channels * n_h, bev_channels),
             nn.ReLU(inplace=True),
-            nn.Linear(out_channels, out_channels),
+            nn.Linear(bev_channels, bev_channels),
             nn.ReLU(inplace=True),
-            nn.Linear(out_channels, out_channels),
+            nn.Linear(bev_channels, bev_channels),
             nn.ReLU(inplace=True),
-            nn.Linear(out_channels, out_channels),
+            nn.Linear(bev_channels, bev_channels),
         )
         self.unet = SparseUNet(
-            out_channels, mid_channels, fine_mode=conv_mode, dense_threshold=dense_threshold
+            bev_channels, mid_channels, fine_mode=conv_mode, dense_threshold=dense_threshold
         )
-        self.heads = SparseHeads(out_channels, out_channels)
+        self.heads = SparseHeads(bev_channels, bev_channels)
         # (parameter copies, table, autocast state) of the last evaluation embedding, see _dense_embedding.
         self._embedding_cache: tuple[list[Tensor], Tensor, tuple[bool, torch.dtype]] | None = None
 
@@ -262,7 +263,7 @@ class CoarseFineSampler(nn.Module):
         """The neck this sampler is paired with in the reference: AGP to 128 channels (§3.2)."""
         from bev360.models.necks import AGPNeck
 
-        return AGPNeck(in_channels, 128)
+        return AGPNeck(in_channels, out_channels=128)
 
     # ------------------------------------------------------------------ module plumbing
     def train(self, mode: bool = True) -> CoarseFineSampler:
@@ -382,7 +383,7 @@ class CoarseFineSampler(nn.Module):
         return pts.reshape(b, c, n, n_h).permute(0, 2, 3, 1)
 
     def pillar_features(self, feats: Tensor, idx: Tensor | None) -> Tensor:
-        """(B, C, h, w) features, (B, N) flat pillar indices (None = all) → (B, N, out_channels) pillar vectors."""
+        """(B, C, h, w) features, (B, N) flat pillar indices (None = all) → (B, N, bev_channels) pillar vectors."""
         pts = self.sample_points(feats, idx)  # (B, N, H, C)
         b, n, n_h, c = pts.shape
         if self.embedding is not None:
