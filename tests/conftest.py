@@ -7,12 +7,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from bev360.runs import CONFIG_DIR
+from bev360 import config
 
 #: Frame size of the tiny dataset (H, 2H, divisible by 16).
 TINY_IMAGE = (64, 128)
@@ -62,14 +60,9 @@ def compose_config(
     output_dir: Path | None = None,
     log_dir: Path | None = None,
 ) -> DictConfig:
-    """Compose ``conf/<config_name>.yaml`` with ``overrides`` (after the fast ones when a dataset is given)."""
+    """``bev360.config.compose_config`` with the fast overrides first when a dataset is given."""
     base = fast_overrides(dataset, output_dir, log_dir) if dataset is not None else []
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(config_name, overrides=[*base, *overrides], return_hydra_config=True)
-    # Lets ${hydra:...} interpolations and HydraConfig.get() work outside @hydra.main.
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return config.compose_config(config_name, [*base, *overrides])
 
 
 @pytest.fixture

@@ -9,7 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from bev360.bench import CONF_DIR, format_table, main, run_bench, split_bench_args
+from hydra.errors import ConfigCompositionException
+
+from bev360.bench import bench, format_table, run_bench
+from bev360.config import compose_config
 from bev360.geometry import BEVGrid
 from bev360.models import Backbone, BEVNet, DenseSampler
 
@@ -59,38 +62,38 @@ def test_training_step_is_timed_on_the_output_grid_of_a_coarser_lattice() -> Non
     assert res["timing"]["bf16"]["train_step_s_median"] > 0
 
 
-def test_bench_args_split_and_validated() -> None:
-    opts, overrides = split_bench_args(
-        ["experiment=quickstart", "bench.timing=false", "bench.precisions=[bf16]"]
-    )
-    assert overrides == ["experiment=quickstart"]
-    assert opts["timing"] is False and opts["precisions"] == ["bf16"] and opts["repeats"] == 5
-    with pytest.raises(ValueError, match=r"unknown bench options.*repeat"):
-        split_bench_args(["bench.repeat=3"])
+def test_bench_options_are_validated() -> None:
+    cfg = compose_config("bench", ["experiment=quickstart", "bench.timing=false", "bench.precisions=[bf16]"])
+    assert cfg.bench.timing is False and list(cfg.bench.precisions) == ["bf16"] and cfg.bench.repeats == 5
+    # a misspelt option is refused at composition, naming the key
+    with pytest.raises(ConfigCompositionException, match=r"bench\.repeat"):
+        compose_config("bench", ["bench.repeat=3"])
     with pytest.raises(ValueError, match="precisions"):
         run_bench(_net(), image_size=(32, 64), precisions=["fp16"], timing=False)
     with pytest.raises(ValueError, match="divisible by 16"):
         run_bench(_net(), image_size=(30, 64), timing=False)
 
 
-@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
 def test_cli_composes_train_config_and_writes_json(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
-    main(
+    cfg = compose_config(
+        "bench",
         [
             "experiment=quickstart",
-            "model.lattice=null",
             "grid.rows=40",
             "grid.cols=40",
             "grid.resolution=2.5",
             "bench.image_size=[32,64]",
             "bench.timing=false",
             f"bench.out={out}",
-        ]
+        ],
+        run_dir=tmp_path / "run",
     )
+    bench(cfg)
     res = json.loads(out.read_text())
     assert res["backbone"] == "resnet18" and res["sampler"] == "DenseSampler"
-    assert res["grid"] == [40, 40] and res["image_size"] == [32, 64]
+    # the quickstart's sampler lattice is the grid coarsened ×2
+    assert res["grid"] == [40, 40] and res["lattice"] == [20, 20] and res["image_size"] == [32, 64]
     assert res["params"] == sum(res["params_parts"].values())
     assert res["gmacs"] > 0
     assert "GMACs" in capsys.readouterr().out

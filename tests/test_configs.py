@@ -202,3 +202,114 @@ def test_paper_compat_reaches_metric_loss_and_backbone() -> None:
     assert model.net.backbone.normalize == "dur360bev"  # resnet under paper: the dataset statistics
     clean = instantiate(compose_config("train", [*TINY_GRID, *PATHS]).model)
     assert not clean.val_iou.double_count_last and clean.net.backbone.normalize == "imagenet"
+
+
+# ------------------------------------------------------------------------------------ every option × experiment
+#: Experiments a user starts from (None: the base config); the paper presets on the synthetic set.
+EXPERIMENTS = (None, "quickstart", "paper_dense_rn101", "paper_coarse_fine_enb4")
+PRODUCT = list(
+    itertools.product(
+        EXPERIMENTS,
+        SAMPLERS,
+        ("resnet18", "efficientnet_b0"),
+        ("upsample_concat", "agp"),
+        LOSSES,
+        COMPATS,
+    )
+)
+NECKS = {"upsample_concat": "UpsampleConcatNeck", "agp": "AGPNeck"}
+
+
+def _experiment(experiment: str | None) -> list[str]:
+    return [] if experiment is None else [f"experiment={experiment}", "data=synthetic"]
+
+
+def test_the_product_has_every_combination() -> None:
+    assert len(PRODUCT) == 128 == len(set(PRODUCT))
+    assert set(NECKS) == {p.stem for p in (CONFIG_DIR / "neck").glob("*.yaml")}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("experiment", "sampler", "backbone", "neck", "loss", "compat"), PRODUCT)
+def test_every_option_builds_inside_every_experiment(
+    experiment: str | None, sampler: str, backbone: str, neck: str, loss: str, compat: str
+) -> None:
+    overrides = [f"sampler={sampler}", f"backbone={backbone}", f"neck={neck}", f"loss={loss}", f"compat={compat}"]
+    cfg = compose_config("train", [*_experiment(experiment), *overrides, *PATHS])
+    resolved_config(cfg)  # every interpolation outside `hydra` resolves
+    torch.manual_seed(0)
+    model = instantiate(cfg.model)
+    net = model.net
+    assert type(net.sampler).__name__ == SAMPLERS[sampler]
+    assert type(net.neck).__name__ == NECKS[neck]
+    assert net.backbone.name == backbone and model.loss.seg == loss and model.compat == compat
+    # one BEV width and one neck width, honoured by whichever sampler and neck were chosen
+    assert net.neck.out_channels == net.sampler.in_channels
+    assert net.neck.out_channels == cfg.model.neck.out_channels
+    s = net.sampler
+    bev_width = s.compressor[0].out_channels if sampler == "dense" else s.height_mlp[-1].out_features
+    assert bev_width == cfg.model.sampler.get("bev_channels", 128)
+    # the experiment's lattice, whatever the sampler
+    assert net.grid == instantiate(cfg.grid).coarsened(cfg.model.lattice_stride, cfg.model.lattice_heights)
+    datamodule = instantiate(cfg.data)
+    assert datamodule.hparams.get("image_size", cfg.data.image_size) == cfg.data.image_size
+
+
+def test_quickstart_keeps_its_budget_with_the_coarse_fine_sampler() -> None:
+    """`experiment=quickstart sampler=coarse_fine` is the quickstart with the other sampler: same lattice, widths,
+    neck, frames, schedule and precision."""
+    dense = compose_config("train", ["experiment=quickstart", *PATHS])
+    cf = compose_config("train", ["experiment=quickstart", "sampler=coarse_fine", *PATHS])
+    for key in ("data", "trainer", "grid"):
+        assert resolved_config(dense)[key] == resolved_config(cf)[key]
+    for key in ("lattice_stride", "lattice_heights", "optimizer", "scheduler", "loss", "neck"):
+        assert resolved_config(dense)["model"][key] == resolved_config(cf)["model"][key]
+    model = instantiate(cf.model)
+    assert type(model.net.sampler).__name__ == "CoarseFineSampler"
+    assert model.net.grid.shape == (100, 100) and model.net.upsample == 2
+    assert model.net.sampler.height_mlp[-1].out_features == 64  # the quickstart's BEV width
+    assert model.net.neck.out_channels == 64 and type(model.net.neck).__name__ == "UpsampleConcatNeck"
+    model.eval()
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, 64, 128))
+    assert out["seg"].shape == (1, 1, 200, 200)
+
+
+@pytest.mark.parametrize("debug", sorted(p.stem for p in (CONFIG_DIR / "debug").glob("*.yaml")))
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_debug_config_builds_inside_every_experiment(debug: str, experiment: str | None) -> None:
+    cfg = compose_config("train", [*_experiment(experiment), f"debug={debug}", *PATHS])
+    resolved_config(cfg)
+    assert cfg.trainer.accelerator == "cpu"
+    torch.manual_seed(0)
+    model = instantiate(cfg.model)
+    instantiate(cfg.data)
+    trainer = instantiate(cfg.trainer, logger=False, enable_progress_bar=False)
+    assert trainer.max_epochs == cfg.trainer.max_epochs
+    if debug == "smoke":
+        assert cfg.data.image_size == [64, 128] and trainer.limit_train_batches == 2
+        model.eval()
+        with torch.no_grad():
+            out = model(torch.rand(1, 3, *cfg.data.image_size))
+        assert out["seg"].shape == (1, 1, cfg.grid.rows, cfg.grid.cols)
+
+
+@pytest.mark.parametrize("trainer", sorted(p.stem for p in (CONFIG_DIR / "trainer").glob("*.yaml")))
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_trainer_option_composes_inside_every_experiment(trainer: str, experiment: str | None) -> None:
+    """Each trainer node resolves to keyword arguments Lightning's Trainer accepts (built where the hardware exists)."""
+    import inspect
+
+    from lightning.pytorch import Trainer
+
+    cfg = compose_config("train", [*_experiment(experiment), f"trainer={trainer}", *PATHS])
+    kwargs = OmegaConf.to_container(cfg.trainer, resolve=True)
+    target = kwargs.pop("_target_")
+    assert target == "lightning.pytorch.trainer.Trainer"
+    plugins = kwargs.pop("plugins", None)
+    inspect.signature(Trainer).bind(**kwargs)  # raises TypeError on a key Trainer does not take
+    for node in plugins or []:
+        instantiate(node)
+    if kwargs["accelerator"] == "cpu":
+        built = instantiate(cfg.trainer, logger=False, enable_progress_bar=False)
+        assert built.max_steps == cfg.trainer.max_steps

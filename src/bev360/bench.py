@@ -6,8 +6,8 @@ Usage::
         [bench.batch=B] [bench.device=cpu|cuda] [bench.precisions=[fp32,bf16]] [bench.repeats=N] \
         [bench.image_size=[H,W]] [bench.keep_pretrained=true] [any other train.yaml override]
 
-Arguments starting with ``bench.`` configure the benchmark; all others are overrides of ``conf/train.yaml``.
-Figures are measurements, not pass/fail checks.
+A Hydra app on ``conf/bench.yaml``, which composes ``conf/train.yaml`` and adds the ``bench`` options (``--help``
+lists them). Figures are measurements, not pass/fail checks.
 """
 
 from __future__ import annotations
@@ -24,30 +24,18 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import hydra
 import torch
+from omegaconf import DictConfig
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from bev360.config import CONFIG_DIR
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.metrics import count_parameters
 from bev360.models.net import BEVNet, build_net
-from bev360.runs import CONFIG_DIR
 
-#: The Hydra config tree (conf/ of the repository or of the installed wheel).
-CONF_DIR = CONFIG_DIR
 PRECISIONS = ("fp32", "bf16")
-#: Defaults of the ``bench.*`` options.
-BENCH_DEFAULTS: dict[str, Any] = {
-    "out": None,
-    "timing": True,
-    "batch": 2,
-    "device": None,
-    "precisions": ["fp32", "bf16"],
-    "repeats": 5,
-    "warmup": 1,
-    "image_size": None,
-    "keep_pretrained": False,
-}
 PART_NAMES = ("backbone", "neck", "sampler")
 
 
@@ -312,37 +300,16 @@ def _device_name(device: torch.device) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def split_bench_args(argv: Sequence[str]) -> tuple[dict[str, Any], list[str]]:
-    """Split ``bench.*`` options (parsed as YAML values) from the Hydra overrides of train.yaml."""
-    from omegaconf import OmegaConf
-
-    bench_args = [a for a in argv if a.startswith("bench.")]
-    overrides = [a for a in argv if not a.startswith("bench.")]
-    for a in bench_args:
-        if "=" not in a:
-            raise ValueError(f"bench option {a!r} needs a value, e.g. bench.repeats=3")
-    parsed = OmegaConf.to_container(OmegaConf.from_dotlist(bench_args)).get("bench", {}) if bench_args else {}
-    unknown = sorted(set(parsed) - set(BENCH_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown bench options {unknown}; known: {sorted(BENCH_DEFAULTS)}")
-    return {**BENCH_DEFAULTS, **parsed}, overrides
-
-
-def compose_config(overrides: Sequence[str], conf_dir: Path = CONF_DIR) -> Any:
-    """Compose ``conf/train.yaml`` with Hydra overrides (no run directory, no logging set-up)."""
-    from hydra import compose, initialize_config_dir
-
-    if not (conf_dir / "train.yaml").is_file():
-        raise FileNotFoundError(f"{conf_dir / 'train.yaml'} not found; bench composes the repository's conf/")
-    with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
-        return compose(config_name="train", overrides=list(overrides))
-
-
-def bench_from_config(cfg: Any, opts: dict[str, Any]) -> dict[str, Any]:
-    """Run the benchmark for a composed train config and ``bench.*`` options."""
+def bench_from_config(cfg: Any) -> dict[str, Any]:
+    """Run the benchmark for a composed ``conf/bench.yaml`` (a train config plus its ``bench`` options)."""
     from hydra.utils import instantiate
     from omegaconf import open_dict
 
+    opts = cfg.get("bench")
+    if opts is None:
+        raise KeyError(
+            "bench_from_config needs the `bench` options: compose conf/bench.yaml, not conf/train.yaml"
+        )
     if not opts["keep_pretrained"] and cfg.model.backbone.get("pretrained") is not None:
         # Cost does not depend on the weights; never download or read a checkpoint just to time a net.
         with open_dict(cfg):
@@ -401,18 +368,27 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """CLI entry point: ``python -m bev360.bench experiment=NAME bench.*=...``."""
-    opts, overrides = split_bench_args(sys.argv[1:] if argv is None else argv)
-    result = bench_from_config(compose_config(overrides), opts)
-    result["overrides"] = list(overrides)
+def bench(cfg: Any) -> dict[str, Any]:
+    """Benchmark a composed ``conf/bench.yaml``: print the table and write ``bench.out`` when set."""
+    from hydra.core.hydra_config import HydraConfig
+
+    result = bench_from_config(cfg)
+    if HydraConfig.initialized():
+        result["overrides"] = list(HydraConfig.get().overrides.task)
     print(format_table(result))
-    if opts["out"]:
-        out = Path(opts["out"])
+    out_path = cfg.bench.get("out")
+    if out_path:
+        out = Path(out_path)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))
         print(f"wrote {out}")
     return result
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="bench")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point: ``python -m bev360.bench experiment=NAME bench.*=...``."""
+    bench(cfg)
 
 
 if __name__ == "__main__":

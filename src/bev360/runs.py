@@ -7,10 +7,8 @@ Patterns: platform_notes.md §1.3–§1.4 (task wrapper, dict-keyed instantiator
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import math
-import os
 import subprocess
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -20,21 +18,11 @@ import lightning as L
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
+from bev360.config import CONFIG_DIR as CONFIG_DIR
+from bev360.config import SWEEPS_DIR as SWEEPS_DIR
 from bev360.metrics import count_parameters
-
-
-def _shipped_dir(name: str) -> Path:
-    """``conf`` / ``sweeps``: the repository's folder in a checkout (editable install), else the wheel's copy."""
-    here = Path(__file__).resolve().parent
-    checkout = here.parents[1] / name
-    return checkout if checkout.is_dir() and (here.parent.name == "src") else here / name
-
-
-#: The Hydra config tree: conf/ of the repository, or bev360/conf of an installed wheel.
-CONFIG_DIR = _shipped_dir("conf")
-#: Study specs: sweeps/ of the repository, or bev360/sweeps of an installed wheel.
-SWEEPS_DIR = _shipped_dir("sweeps")
-METRICS_FILE = "metrics.json"
+from bev360.record import METRICS_FILE as METRICS_FILE
+from bev360.record import RunRecord, write_record
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -260,21 +248,24 @@ def to_float(value: Any) -> float | None:
 
 
 @rank_zero_only
-def write_metrics(path: str | Path, metrics: Mapping[str, Any]) -> Path:
-    """Write the run summary as indented JSON (rank 0 only), atomically: a reader (report, sweep) never sees half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(dict(metrics), indent=2, sort_keys=False, default=str) + "\n")
-    os.replace(tmp, path)
-    return path
+def write_metrics(path: str | Path, record: RunRecord | Mapping[str, Any]) -> Path:
+    """Write the run record (rank 0 only) through ``bev360.record.write_record``: atomic, versioned, checked.
+
+    A plain mapping is read as a record first, so it must hold valid fields (unknown keys are kept as they are).
+    """
+    if not isinstance(record, RunRecord):
+        record = RunRecord.from_dict(record, source=path)
+    return write_record(path, record)
 
 
 @rank_zero_only
-def print_summary(metrics: Mapping[str, Any], title: str = "bev360 run") -> None:
+def print_summary(metrics: RunRecord | Mapping[str, Any], title: str = "bev360 run") -> None:
     """Print the final table: IoU at each range, parameters, efficiency score, wall time and output paths."""
     from rich.console import Console
     from rich.table import Table
+
+    if isinstance(metrics, RunRecord):
+        metrics = metrics.to_dict()
 
     def fmt(value: Any, spec: str) -> str:
         return "–" if value is None else format(value, spec)

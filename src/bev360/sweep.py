@@ -47,14 +47,16 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from optuna.trial import FrozenTrial, TrialState
 from optuna_integration import PyTorchLightningPruningCallback
 
-from bev360.runs import CONFIG_DIR, METRICS_FILE, SWEEPS_DIR, resolved_config
+from bev360.config import SWEEPS_DIR, compose_config
+from bev360.record import METRICS_FILE, SCORE_FIELDS, RunRecord, read_record
+from bev360.runs import resolved_config
 
 log = logging.getLogger(__name__)
 
 DEFAULT_SPEC = SWEEPS_DIR / "gamma_optuna.yaml"
 DEFAULT_ENTRY = "bev360.train:train"
-#: Numbers of a finished run copied into each trial's user attributes (from its metrics.json).
-TRIAL_ATTRS = ("iou_100", "iou_50", "iou_20", "eff_score", "params_m")
+#: Numbers of a finished run copied into each trial's user attributes (from its run record, metrics.json).
+TRIAL_ATTRS = SCORE_FIELDS
 #: States that count towards ``n_trials``.
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 
@@ -433,7 +435,7 @@ def plan_sweep(
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     base = (*spec.overrides, *overrides)
-    cfg = compose_config(base)
+    cfg = compose_config("train", base, job_num=0)
     log_dir = Path(str(cfg.paths.log_dir)).resolve()
     name = study_name or spec.study_name
     n = spec.n_trials if n_trials is None else n_trials
@@ -554,27 +556,6 @@ def _pid_alive(pid: int) -> bool:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def compose_config(
-    overrides: Sequence[str], run_dir: str | Path | None = None, job_num: int = 0
-) -> DictConfig:
-    """Compose ``conf/train.yaml`` with ``overrides`` outside ``@hydra.main``; ``run_dir`` becomes the output dir.
-
-    Sets the ``hydra.runtime``/``hydra.job`` keys a real Hydra run would set, and registers the config with
-    ``HydraConfig`` so ``${hydra:...}`` interpolations resolve.
-    """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
-
-    extra = [f"hydra.job.num={job_num}", f"hydra.job.id={job_num}"]
-    if run_dir is not None:
-        out = str(Path(run_dir).resolve())
-        extra += [f"hydra.run.dir={out}", f"hydra.runtime.output_dir={out}", f"paths.output_dir={out}"]
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=[*overrides, *extra], return_hydra_config=True)
-    HydraConfig.instance().set_config(cfg)
-    return cfg
-
-
 _ACTIVE_TRIAL: list[optuna.Trial] = []
 
 
@@ -691,7 +672,7 @@ class TrialObjective:
         trial.set_user_attr("run_dir", str(run_dir))
         try:
             overrides = [*plan.overrides, *(p.override(params[p.name]) for p in plan.spec.params)]
-            cfg = compose_config(overrides, run_dir=run_dir, job_num=trial.number)
+            cfg = compose_config("train", overrides, run_dir=run_dir, job_num=trial.number)
             _sweep_config(cfg, plan, trial.number)
             write_config_snapshot(cfg, run_dir, overrides)
             with active_trial(trial):
@@ -722,17 +703,14 @@ def _objective_value(metrics: Mapping[str, Any], name: str) -> float:
 
 
 def _run_record(run_dir: Path, metrics: Mapping[str, Any]) -> dict[str, Any]:
-    """The run's headline numbers: metrics.json when train wrote one, else the returned metrics."""
+    """The run's headline numbers and stage: its run record when train wrote one, else the returned metrics."""
     path = run_dir / METRICS_FILE
-    source: Mapping[str, Any] = metrics
     if path.is_file():
-        import json
-
-        source = json.loads(path.read_text())
-    record = {key: source.get(key) for key in TRIAL_ATTRS if source.get(key) is not None}
-    if source.get("stage") is not None:
-        record["stage"] = source["stage"]
-    return record
+        record = read_record(path)  # a bad file fails the trial, with the file and the fix in its error
+    else:
+        returned = {key: metrics[key] for key in (*TRIAL_ATTRS, "stage") if key in metrics}
+        record = RunRecord.from_dict(returned, source="the metrics train(cfg) returned")
+    return record.headline((*TRIAL_ATTRS, "stage"))
 
 
 def run_worker(plan: SweepPlan, train_fn: TrainFn | None = None) -> optuna.Study:
@@ -828,7 +806,7 @@ def _prepare_data(plan: SweepPlan) -> None:
     """Generate the synthetic dataset once, so K workers' first trials do not all write it at the same time."""
     from hydra.utils import instantiate
 
-    cfg = compose_config(plan.overrides)
+    cfg = compose_config("train", plan.overrides, job_num=0)
     datamodule = instantiate(cfg.data)
     if hasattr(datamodule, "prepare_data"):
         datamodule.prepare_data()

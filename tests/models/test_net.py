@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bev360.config import compose_config
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.models import AGPNeck, Backbone, BEVNet, DenseSampler, UpsampleConcatNeck, build_net
 from bev360.models.backbones import BACKBONES
 
 SMALL = BEVGrid(rows=40, cols=40, resolution=2.5)
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def _small_net(name: str = "resnet18", **kwargs) -> BEVNet:
@@ -145,13 +144,9 @@ def test_paper_dense_turns_on_image_flip() -> None:
 
 
 def _compose(overrides):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name="train", overrides=overrides)
+    return compose_config("train", overrides)
 
 
-@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
 @pytest.mark.parametrize(("extra", "neck_cls"), [([], UpsampleConcatNeck), (["neck=agp"], AGPNeck)])
 def test_build_net_from_composed_config(extra, neck_cls) -> None:
     from hydra.utils import instantiate
@@ -167,7 +162,6 @@ def test_build_net_from_composed_config(extra, neck_cls) -> None:
     assert out["seg"].shape == (1, 1, 40, 40)
 
 
-@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
 def test_build_net_accepts_grid_and_camera_configs() -> None:
     cfg = _compose(
         ["backbone=resnet18", "grid.rows=40", "grid.cols=40", "grid.resolution=2.5", "compat=paper"]
@@ -179,7 +173,6 @@ def test_build_net_accepts_grid_and_camera_configs() -> None:
         build_net({"backbone": cfg.model.backbone}, None, None)
 
 
-@pytest.mark.skipif(not (CONF_DIR / "train.yaml").is_file(), reason="conf/train.yaml not present")
 def test_build_net_samples_on_model_lattice_and_outputs_on_grid() -> None:
     from hydra.utils import instantiate
 
