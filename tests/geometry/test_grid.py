@@ -66,3 +66,20 @@ def test_small_grid_crops_and_errors():
         g.crop(21)
     with pytest.raises(ValueError, match="resolution"):
         BEVGrid(resolution=0)
+
+
+def test_coarsened_grid_covers_the_same_square():
+    g = BEVGrid()
+    lat = g.coarsened(2, heights=(-0.875, 0.375))
+    assert (lat.rows, lat.cols, lat.resolution, lat.heights) == (100, 100, 1.0, (-0.875, 0.375))
+    assert lat.extent_m == g.extent_m
+    # a coarse cell's centre is the mean of the 2 × 2 fine cells it covers
+    fine = g.cell_centers(torch.float64).reshape(100, 2, 100, 2, 2).mean(dim=(1, 3))
+    assert torch.allclose(lat.cell_centers(torch.float64), fine)
+    assert g.coarsened(1) == g and g.coarsened(4).heights == g.heights
+
+
+@pytest.mark.parametrize(("stride", "message"), [(3, "does not divide"), (0, ">= 1"), (1.5, "whole number")])
+def test_coarsened_refuses_a_stride_that_does_not_tile_the_grid(stride, message):
+    with pytest.raises(ValueError, match=message):
+        BEVGrid().coarsened(stride)
