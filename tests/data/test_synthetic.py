@@ -15,6 +15,7 @@ from bev360.data import synthetic as S
 from bev360.data.dataset import Dur360BEVDataset
 from bev360.data.errors import DatasetLayoutError
 from bev360.data.images import raw_to_upright
+from bev360.data.synthetic import sampling
 from bev360.data.verify import verify
 from bev360.geometry.camera import DualFisheyeCamera
 from bev360.viz import box_corners
@@ -51,6 +52,15 @@ def box_silhouette(
 def md5s(root: Path) -> dict[str, str]:
     return {
         p.relative_to(root).as_posix(): hashlib.md5(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def sha256s(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root``, keyed by its path relative to ``root``."""
+    return {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(root.rglob("*"))
         if p.is_file()
     }
@@ -147,10 +157,10 @@ def test_scene_sampler_statistics():
 def test_vehicle_footprints_do_not_overlap():
     for index in range(20):
         boxes = S.frame_scene(5, index).vehicle_boxes()
-        rects = [S._rect(b[0], b[1], b[3], b[4], b[6]) for b in boxes]
+        rects = [sampling._rect(b[0], b[1], b[3], b[4], b[6]) for b in boxes]
         for i in range(len(rects)):
             for j in range(i):
-                assert not S._rects_overlap(rects[i], rects[j]), (index, boxes[i], boxes[j])
+                assert not sampling._rects_overlap(rects[i], rects[j]), (index, boxes[i], boxes[j])
 
 
 def test_lidar_sweep_hits_the_scene():
@@ -178,6 +188,90 @@ def test_lidar_sweep_hits_the_scene():
 @pytest.fixture(scope="module")
 def full_res_set(tmp_path_factory) -> Path:
     return S.generate(tmp_path_factory.mktemp("synth") / "set", 6, seed=0, progress=False)
+
+
+# ------------------------------------------------------------------------------------------ pinned bytes
+# sha256 of every file two sets are made of, taken from the generator before it became a package, so that a
+# refactor cannot change a single byte of the data the seed promises. Nothing is excluded: timestamps.txt
+# count from a fixed start (not the write time), md5sums.txt lists paths relative to the root, and no other
+# file holds a date, a host or an absolute path. PNG, pickle and float bytes come from this environment's
+# OpenCV/zlib, Python and NumPy; a deliberate change of the renderer or a library upgrade that moves them
+# updates these constants in the same commit.
+#: seed 11, 4 frames at 64 × 128 with LiDAR.
+SMALL_LIDAR_SHA256 = {
+    "image/data/0000000000.png": "a5195be619de0a8a1c7feb6d4e2d8692720cea2c7d61819842cd3f8f18712e5c",
+    "image/data/0000000001.png": "6eccf11e5e3c27c7d4f1767b6062a96b926dd9531dd9d9e034cefe4e3a7f72fb",
+    "image/data/0000000002.png": "f829e4d733db55311c7d9207aaa96d2e3367546e7d1a6464b574539f0fff18ef",
+    "image/data/0000000003.png": "bd0e02934596d92324b740bbc5bfed9c0b911f929cf935f764b67b8295dc58a5",
+    "image/timestamps.txt": "22aecbfd4bd445aa2c56130e3b001163b1baa53f1139408798420a45687816e3",
+    "labels/data/0000000000.txt": "6586876529b897939789e401743adc574e2d661ed3cb6d70bb21292ef4b5604a",
+    "labels/data/0000000001.txt": "dd0f814be4cb4973ec0f95a432140ce0c6c960d07fa2be328361fe4688f93ca7",
+    "labels/data/0000000002.txt": "d179cb42b2e9190a14bd7bc420dd6235cf332eda0072fef34a400d0a740874f4",
+    "labels/data/0000000003.txt": "27c59264733b6730b8006c99eb088c1c7e07f42b5786a3baa4570957e220267a",
+    "labels/dataformat.txt": "3cdc625412ed174340dd90f7aa4142d7eace2ab93c2cff583231e50e5255e87e",
+    "labels/timestamps.txt": "88827e2d146a8c08322b2d0b83cf3b31688d5f2776b104528218b7983ff0407c",
+    "md5sums.txt": "31daec1e0e9f1475195a1d0b0b67a8c8c749178b3f4f497dbb6e622e82eab24f",
+    "metadata/dataset_indices.pkl": "3bbaccdfc6b637b176d959a29a70cbbdbc264186a8e2561c3579e63bd8da3a92",
+    "metadata/os1.json": "2542532dec43137752a7cbbc6078f6facf6927ca5321210b0ea619ada9aaa31a",
+    "ouster_points/data/0000000000.bin": "390d667383fe0924146ccf3a8e3386c16b7463b4ec399fe3071bf719a0a3c879",
+    "ouster_points/data/0000000001.bin": "6d7f02212d162a54f1892063e8c0a3c0393973cf2ffc1ebf9048dbbba8d0fa64",
+    "ouster_points/data/0000000002.bin": "1e05e759d4a3ea08a4ab9238f110aad5af41fae96e372c3be140e33306a5a1af",
+    "ouster_points/data/0000000003.bin": "c272e0bc6af0c5a0ccafbcf534c8c89454193069d3684d459dc64c7971f9ff94",
+    "ouster_points/dataformat.txt": "fd22a28bd0ef4da2889c69e7a09b7e1d8d9d71a6f84ff2772bcbe716682793d7",
+    "ouster_points/timestamps.txt": "88827e2d146a8c08322b2d0b83cf3b31688d5f2776b104528218b7983ff0407c",
+    "oxts/data/0000000000.txt": "61b035c372a0fb8d5c8fb05df4184a4b9c0f8e4713d78aa6af9ba543c2426c9a",
+    "oxts/data/0000000001.txt": "b7803baddb1b49a442a609fa79edd7d473e126bba428e95f50d7d24a898a3bd3",
+    "oxts/data/0000000002.txt": "7f13e66877aba292fdbb192ae6f401e6a955a44730cb7cec2dc3eea41485248f",
+    "oxts/data/0000000003.txt": "ba72aca8959b2b49ba504bcfe38bf5c4190c328f63290370442b03b8b42dd702",
+    "oxts/dataformat.txt": "a07ca0712bd55aa2cb4f9c223d62a37891eb376deee8073e5ce65b54a07cb03c",
+    "oxts/timestamps.txt": "1c78e5820b243d94e6bf38dfdc5274627cb4c9709a42747859e8de41a587c4c4",
+}
+#: seed 0, 6 frames at the reference 640 × 1280, camera only (the ``full_res_set`` fixture).
+FULL_SIZE_SHA256 = {
+    "image/data/0000000000.png": "32581475058a208fa1cb4e987aa70f606eaecbec5e45483b2f4e4fce317b7c65",
+    "image/data/0000000001.png": "15822d8bbab300db9a5e6a1dfea20f10bd50a1c5f1ea497edad36e8d635c3083",
+    "image/data/0000000002.png": "f54548df8e2abe17a1da991a7fe6d1a7e072e47b6e7d86c825b81bc500f9aad4",
+    "image/data/0000000003.png": "dcb11602cb7452fcf05fee79703833aa3a506c8af1282307da1655423f6a6d4e",
+    "image/data/0000000004.png": "c577185ede5bc8ee818aafd298dd6ed408b0233a2438a70bc3d70d18465ad910",
+    "image/data/0000000005.png": "6a9118e677ecd00f090a976220c1b64947a168fd1fbb6be889b918680521f36b",
+    "image/timestamps.txt": "00389c16031d810eec288097828331419fc26ac8785831264135db9ab2758dcd",
+    "labels/data/0000000000.txt": "258d7a7bf19bebb9f9b91986886c440007631a1b4de42d828aaa0096f598f63d",
+    "labels/data/0000000001.txt": "6cf219a0bffc7a9ae25e23499eb519f68163d6d707778d11a494277219bf63d4",
+    "labels/data/0000000002.txt": "8a5323d3cc4aa31e6127ff314e2bf164a3846a6d94677245c9a10579ebf0f56c",
+    "labels/data/0000000003.txt": "b8cd1377187da1b45983a0746686dac6f2faf15f2156323270a74ac0ec0d4c37",
+    "labels/data/0000000004.txt": "bb5252cc2bb5f7a8a9088782968343d99c6fbff9b70c03b21c2c4dde87b3c649",
+    "labels/data/0000000005.txt": "787b9a5d018d16619b18adaade3339422990d8cca2abd43e84a0b32768f2f0b1",
+    "labels/dataformat.txt": "3cdc625412ed174340dd90f7aa4142d7eace2ab93c2cff583231e50e5255e87e",
+    "labels/timestamps.txt": "49f90428c8e5e12ac0c045abf6de7095eb58420440036e954345e490659c9e88",
+    "md5sums.txt": "67c84a45dd8ee47f684a9c3dac24396b66ffb9bdff5f281511f79cf9a144c49a",
+    "metadata/dataset_indices.pkl": "7c6d53ea0f7076636a1e21c5ce7f9ee2149abe1ac0b7ab502324f774a80d286d",
+    "metadata/os1.json": "2542532dec43137752a7cbbc6078f6facf6927ca5321210b0ea619ada9aaa31a",
+    "oxts/data/0000000000.txt": "852d0d50cbab6c41dca2bb18841d04eb376a45dde4224295256afbd0900ed381",
+    "oxts/data/0000000001.txt": "ecf7e93eadd11a0b818642854b4e78eda3807aa3d10c7d7b846212316e45194d",
+    "oxts/data/0000000002.txt": "ac25fdfbfcf48d1c8bc0a783852003dd5c9f392c98c434fb1bb1a59400757000",
+    "oxts/data/0000000003.txt": "dfc1c2ace753cab7f260b39473222ace967f29ac6333e0e9d0cd66c7a88ce95a",
+    "oxts/data/0000000004.txt": "f2269cdf44676e4357cbc688c9d3ec6e09bae5f666a830e52cffd87245d14698",
+    "oxts/data/0000000005.txt": "a7c4dc97518a2c1593aaf728fadca59fabe269d99afbcbc2ee58af7545e0cf4f",
+    "oxts/dataformat.txt": "a07ca0712bd55aa2cb4f9c223d62a37891eb376deee8073e5ce65b54a07cb03c",
+    "oxts/timestamps.txt": "1516f6f8d87eb7be125f9eadc53e5902b0c082b338bbbbbf73d04d8806a9d306",
+}
+
+
+def _changed(got: dict[str, str], pinned: dict[str, str]) -> list[str]:
+    return sorted(k for k in got.keys() | pinned.keys() if got.get(k) != pinned.get(k))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_same_seed_gives_the_pinned_bytes(tmp_path: Path, workers: int):
+    root = S.generate(tmp_path / "set", 4, seed=11, lidar=True, image_size=(64, 128), workers=workers,
+                      progress=False)  # fmt: skip
+    got = sha256s(root)
+    assert got == SMALL_LIDAR_SHA256, f"files whose bytes changed: {_changed(got, SMALL_LIDAR_SHA256)}"
+
+
+def test_reference_size_set_gives_the_pinned_bytes(full_res_set: Path):
+    got = sha256s(full_res_set)
+    assert got == FULL_SIZE_SHA256, f"files whose bytes changed: {_changed(got, FULL_SIZE_SHA256)}"
 
 
 def test_synth_verify_dataset_round_trip(full_res_set: Path):
@@ -224,6 +318,15 @@ def test_same_seed_same_bytes_any_workers_different_seed_differs(tmp_path: Path)
     assert ma == mb
     images = [k for k in ma if k.startswith("image/data/")]
     assert len(images) == 4 and all(ma[k] != mc[k] for k in images)
+
+
+def test_progress_counts_the_frames_workers_finish_and_is_silent_when_off(tmp_path: Path, capfd):
+    S.generate(tmp_path / "p", 3, seed=2, image_size=SMALL, workers=2, progress=True)
+    err = capfd.readouterr().err
+    assert "synth" in err and "3/3 frames" in err  # the parent's bar reached every frame the workers wrote
+    S.generate(tmp_path / "p", 3, seed=2, image_size=SMALL, progress=True)  # complete: no frame to render
+    S.generate(tmp_path / "q", 2, seed=2, image_size=SMALL, progress=False)
+    assert capfd.readouterr().err == ""
 
 
 def test_resume_rewrites_only_missing_frames(tmp_path: Path):
