@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bev360.record import RunRecord, write_record
+
 #: (sampler, backbone, parameters in M, IoU_100 at the best γ, best γ): shaped like the paper's two models.
 CONFIGS = (
     ("dense", "resnet101", 42.05, 0.40, 1.0),
@@ -86,8 +88,13 @@ def write_runs(
     seeds: tuple = SEEDS,
     bad: bool = True,
     pictures: int = 3,
+    legacy: int = 1,
 ) -> FakeRuns:
-    """Write Hydra-style multirun folders with one metrics.json each (and pictures for the first few); bad files too."""
+    """Write Hydra-style multirun folders with one metrics.json each (and pictures for the first few); bad files too.
+
+    The first ``legacy`` runs are written as before the record had a schema version (plain JSON, no version key),
+    the others by ``bev360.record.write_record``, as train and eval write them now.
+    """
     out = FakeRuns(Path(root))
     k = 0
     for sampler, backbone, params_m, peak, best_gamma in configs:
@@ -101,7 +108,10 @@ def write_runs(
                     write_bev_png(run / "bev_val.png", seed=k)
                     # Relative and absolute forms both occur in practice.
                     metrics["bev_picture"] = "bev_val.png" if k % 2 else str(run / "bev_val.png")
-                (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
+                if k < legacy:
+                    (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
+                else:
+                    write_record(run / "metrics.json", RunRecord.from_dict(metrics))
                 out.valid.append(run / "metrics.json")
                 out.metrics.append(metrics)
                 k += 1

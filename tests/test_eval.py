@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -11,6 +10,7 @@ from hydra.core.global_hydra import GlobalHydra
 
 from bev360.eval import evaluate, load_checkpoint
 from bev360.lit_module import CONFIG_KEY
+from bev360.record import read_record
 from conftest import compose_config
 
 
@@ -41,7 +41,10 @@ def test_eval_reproduces_the_final_validation(trained_run, compose_eval, tmp_pat
     val = trained_run["summary"]["val"]
     for r in (100, 50, 20):
         assert metrics[f"test/iou_{r}"] == pytest.approx(val[f"iou_{r}"], abs=1e-7)
-    summary = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    record = read_record(tmp_path / "eval" / "metrics.json", legacy=False)
+    assert record == objects["record"] and record.stage == "test" and record.val == {}
+    assert record.train_seed == 0 and record.data_root and record.image_size == [64, 128]
+    summary = record.to_dict()
     assert summary["iou_100"] == pytest.approx(val["iou_100"], abs=1e-7)
     assert summary["checkpoint"] == ckpt and summary["steps"] == trained_run["summary"]["steps"]
     assert summary["params_m"] == pytest.approx(trained_run["summary"]["params_m"])

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 import report_fixtures as fx
+from bev360.record import SCHEMA_VERSION
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "iou_dashboard.ipynb"
 
@@ -44,6 +45,8 @@ def test_dashboard_notebook_executes(tmp_path, monkeypatch):
     text, rich, errors = _outputs(nb)
     assert not errors, "\n".join(e["ename"] + ": " + e["evalue"] for e in errors)
     assert f"{len(fake.valid)} runs" in text and "2 complete Optuna trials" in text
+    # write_runs leaves one record from before schema versions; it reads as v0 beside the current ones.
+    assert f"run records by schema version: v0: 1, v{SCHEMA_VERSION}: {len(fake.valid) - 1}" in text
     assert "'FAIL': 2" in text  # the study summary counts failed trials
     for bad in fake.bad:
         assert str(bad) in text

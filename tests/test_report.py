@@ -248,6 +248,48 @@ def test_journal_storage_of_multi_worker_sweeps_is_read(tmp_path):
         R.collect_trials(f"journal:{tmp_path / 'other.journal'}")
 
 
+def test_trial_fields_come_from_params_by_their_exact_config_key(tmp_path):
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url = f"sqlite:///{tmp_path / 'p.db'}"
+    study = optuna.create_study(study_name="p", storage=url, direction="maximize")
+    dist = optuna.distributions.FloatDistribution(0.0, 5.0)
+    seeds = optuna.distributions.IntDistribution(0, 9)
+    # Only `model.loss.gamma` is the focal-loss γ and only `seed` the run seed; other keys ending the same way
+    # (a data generator's seed, another module's gamma) must not land in those fields.
+    params = {"model.loss.gamma": 1.5, "model.scheduler.gamma": 0.1, "data.synthetic.seed": 5}
+    dists = {"model.loss.gamma": dist, "model.scheduler.gamma": dist, "data.synthetic.seed": seeds}
+    study.add_trial(
+        optuna.trial.create_trial(params=params, distributions=dists, value=0.3, user_attrs={"iou_100": 0.3})
+    )
+    (trial,) = R.collect_trials(url, "p")
+    assert trial["gamma"] == 1.5 and trial["seed"] is None
+    study.add_trial(
+        optuna.trial.create_trial(
+            params={"model.scheduler.gamma": 0.1},
+            distributions={"model.scheduler.gamma": dist},
+            value=0.3,
+            user_attrs={"iou_100": 0.3},
+        )
+    )
+    assert {t["trial"]: t["gamma"] for t in R.collect_trials(url, "p")} == {0: 1.5, 1: None}
+
+
+def test_run_records_of_every_schema_version_are_read_and_newer_ones_skipped(tmp_path):
+    from bev360.record import SCHEMA_VERSION, RunRecord, write_record
+
+    _write(tmp_path / "v0" / "metrics.json", _run(tmp_path, gamma=1.0))  # before the version key
+    write_record(tmp_path / "v1" / "metrics.json", RunRecord.from_dict(_run(tmp_path, gamma=2.0)))
+    newer = _write(tmp_path / "v9" / "metrics.json", {"schema_version": SCHEMA_VERSION + 1, **_run(tmp_path)})
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning, match="upgrade bev360"):
+        runs = R.collect_runs(tmp_path, issues)
+    assert sorted((r["gamma"], r["schema_version"]) for r in runs) == [(1.0, 0), (2.0, SCHEMA_VERSION)]
+    assert [(i["path"], i["kind"]) for i in issues] == [(str(newer), "skipped")]
+    assert "schema version" in issues[0]["reason"] and not issues[0]["reason"].startswith(str(newer))
+
+
 def test_trial_and_its_run_folder_count_once(tmp_path):
     run_dir = tmp_path / "logs" / "trial_0"
     _write(run_dir / "metrics.json", _run(tmp_path, sampler="dense", backbone="resnet101", steps=123))

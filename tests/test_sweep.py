@@ -22,6 +22,7 @@ from optuna.distributions import FloatDistribution
 from optuna.trial import TrialState
 
 from bev360 import sweep
+from bev360.record import SCORE_FIELDS, RecordError, RunRecord, read_record, write_record
 from bev360.runs import CONFIG_DIR, instantiate_callbacks
 from postgres import postgres_url  # noqa: F401  (pytest fixture)
 
@@ -59,15 +60,10 @@ def fake_train(cfg):
                 SimpleNamespace(sanity_checking=False, callback_metrics=metrics),
                 SimpleNamespace(current_epoch=0),
             )
-    summary = {
-        "iou_100": iou,
-        "iou_50": iou + 0.1,
-        "iou_20": iou + 0.2,
-        "params_m": 2.0,
-        "eff_score": 50 * iou,
-    }
-    summary["stage"] = "val"
-    (out / "metrics.json").write_text(json.dumps(summary))
+    record = RunRecord(
+        iou_100=iou, iou_50=iou + 0.1, iou_20=iou + 0.2, params_m=2.0, eff_score=50 * iou, stage="val"
+    )
+    write_record(out / "metrics.json", record)
     return {"val/iou_100": iou, "val/iou_50": iou + 0.1}, {}
 
 
@@ -255,6 +251,47 @@ def test_failed_trial_is_recorded_with_its_error_and_the_study_goes_on(tmp_path)
     assert "error" not in study.trials[1].user_attrs
 
 
+def test_trial_attrs_come_from_the_run_record_else_from_what_train_returned(tmp_path):
+    run_dir = tmp_path / "trial_0"
+    returned = {
+        "val/iou_100": 0.25,
+        "iou_100": 0.25,
+        "iou_50": 0.3,
+        "params_m": 2.0,
+        "stage": "val",
+        "steps": 9,
+    }
+    # No record written: the returned summary keys, checked like a record.
+    assert sweep._run_record(run_dir, returned) == {
+        "iou_100": 0.25,
+        "iou_50": 0.3,
+        "params_m": 2.0,
+        "stage": "val",
+    }
+    with pytest.raises(RecordError, match="outside"):
+        sweep._run_record(run_dir, {"iou_100": 25.0})
+    # A record written before schema versions still gives the attributes; the file wins over the returned dict.
+    run_dir.mkdir()
+    (run_dir / "metrics.json").write_text(json.dumps({"iou_100": 0.4, "eff_score": 20.0, "stage": "test"}))
+    assert sweep._run_record(run_dir, returned) == {"iou_100": 0.4, "eff_score": 20.0, "stage": "test"}
+    assert sweep.TRIAL_ATTRS == SCORE_FIELDS
+
+
+def test_a_broken_run_record_fails_the_trial_naming_the_file(tmp_path):
+    def writes_half(cfg):
+        path = Path(cfg.paths.output_dir) / "metrics.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text('{"iou_100": 0.3, ')  # cut short, as a full disk or an interrupted copy leaves a file
+        return {"val/iou_100": 0.3}, {}
+
+    study = sweep.run_sweep(plan_for(tmp_path, n_trials=1, max_failures=1), train_fn=writes_half)
+    (trial,) = study.trials
+    assert trial.state == TrialState.FAIL
+    error = trial.user_attrs["error"]
+    assert error.startswith("RecordError: ") and "malformed JSON" in error
+    assert str(Path(trial.user_attrs["run_dir"]) / "metrics.json") in error
+
+
 def test_sweep_stops_after_max_failures(tmp_path):
     def always_fails(cfg):
         raise ValueError("broken config")
@@ -266,7 +303,7 @@ def test_sweep_stops_after_max_failures(tmp_path):
 def test_trial_config_gets_pruning_callback_and_wandb_study_group(tmp_path):
     spec = sweep.spec_from_dict(spec_dict(pruner={"name": "median", "n_startup_trials": 1}))
     plan = plan_for(tmp_path, spec=spec, overrides=["logger=wandb"])
-    cfg = sweep.compose_config(plan.overrides, run_dir=plan.run_dir(7), job_num=7)
+    cfg = sweep.compose_config("train", plan.overrides, run_dir=plan.run_dir(7), job_num=7)
     sweep._sweep_config(cfg, plan, 7)
     assert cfg.logger.wandb.group == "gamma_test" and cfg.logger.wandb.job_type == "sweep"
     assert cfg.callbacks.optuna_pruning == {"_target_": "bev360.sweep.TrialPruning", "monitor": "val/iou_100"}
@@ -350,7 +387,7 @@ def test_real_study_of_two_trials_resumes_to_three(tmp_path, tiny_data):
     assert len(study.trials) == len(complete) == 3
     assert [(t.number, t.params, t.value, t.datetime_complete, t.user_attrs) for t in complete[:2]] == before
     for t in complete:
-        metrics = json.loads((Path(t.user_attrs["run_dir"]) / "metrics.json").read_text())
+        metrics = read_record(Path(t.user_attrs["run_dir"]) / "metrics.json", legacy=False).to_dict()
         assert metrics["gamma"] == pytest.approx(t.params["model.loss.gamma"])
         assert 0.0 <= t.value <= 1.0 and t.user_attrs["iou_100"] == pytest.approx(metrics["iou_100"])
         assert (
@@ -501,7 +538,7 @@ def test_gamma_grid_multirun_writes_one_metrics_json_per_gamma(tmp_path):
     files = sorted(
         (tmp_path / "gamma_grid" / "multiruns").glob("*/*/metrics.json"), key=lambda p: int(p.parent.name)
     )
-    records = [json.loads(p.read_text()) for p in files]
+    records = [read_record(p, legacy=False).to_dict() for p in files]
     assert [r["gamma"] for r in records] == PAPER_GAMMAS
     assert {(r["sampler"], r["backbone"], r["task_name"]) for r in records} == {
         ("dense", "resnet18", "gamma_grid")

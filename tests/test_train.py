@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from bev360.callbacks import RNGStateCheckpoint, bev_picture
+from bev360.record import SCHEMA_VERSION, read_record
 from bev360.runs import CONFIG_DIR, find_last_checkpoint, seed_run
 from bev360.train import train
 from bev360.viz import BEV_BACKGROUND, FN_COLOUR, FP_COLOUR, TP_COLOUR
@@ -46,8 +47,14 @@ def test_smoke_run_trains_validates_tests_and_writes_metrics(
     cfg = compose_fast(["debug=smoke", f"sampler={sampler}", *extra])
     metrics, objects = train(cfg)
     out = tmp_path / "run"
+    record = read_record(out / "metrics.json", legacy=False)
+    assert record == objects["record"] and record.schema_version == SCHEMA_VERSION
     summary = json.loads((out / "metrics.json").read_text())
-    assert METRICS_KEYS <= set(summary)
+    assert METRICS_KEYS <= set(summary) and summary == record.to_dict()
+    assert summary["stage"] == "test" and summary["ckpt_path"] == (
+        summary["best_checkpoint"] or summary["checkpoint"]
+    )
+    assert summary["run_dir"] == summary["output_dir"] == str(out)
     assert summary["sampler"] == sampler and summary["backbone"] == "resnet18" and summary["seed"] == 0
     assert summary["steps"] == 2  # debug=smoke: two training batches
     assert summary["loss"] == "focal" and summary["gamma"] == 2.0
@@ -83,8 +90,8 @@ def test_cli_entry_point_with_logger_null(tiny_dataset: Path, tmp_path: Path) ->
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run(cmd + overrides, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads((out / "metrics.json").read_text())
-    assert summary["stage"] == "val" and summary["steps"] == 2
+    summary = read_record(out / "metrics.json", legacy=False)
+    assert summary.stage == "val" and summary.steps == 2 and summary.test == {}
     assert not (out / "csv").exists()  # no logger
     assert (out / ".hydra" / "config.yaml").is_file() and (out / "debug.log").is_file()
     assert "IoU_100" in proc.stdout and "metrics.json" in proc.stdout  # the final table
@@ -175,10 +182,12 @@ def test_wandb_offline_run_is_written_under_the_run_dir(compose_fast, tmp_path: 
             summary.update(
                 {item.key or "/".join(item.nested_key): item.value_json for item in record.summary.update}
             )
-    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    record = read_record(tmp_path / "run" / "metrics.json")
+    # The W&B summary holds exactly the record's set headline fields.
+    assert {k for k in summary if k.startswith("final/")} == {f"final/{k}" for k in record.headline()}
     for key in ("iou_100", "iou_50", "iou_20", "eff_score", "params_m"):
-        assert float(summary[f"final/{key}"]) == pytest.approx(metrics[key]), key
-    assert json.loads(summary["final/sampler"]) == metrics["sampler"]
+        assert float(summary[f"final/{key}"]) == pytest.approx(getattr(record, key)), key
+    assert json.loads(summary["final/sampler"]) == record.sampler
     for key in ("val/iou_100", "val/iou_50", "val/iou_20", "val/eff_score", "train/loss"):
         assert 0.0 <= float(history[key]) < 1e3, key
     assert history["val/bev/_type"] == '"images/separated"'

@@ -14,6 +14,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from bev360.lit_module import CONFIG_KEY
+from bev360.record import RunRecord
 from bev360.runs import (
     CHOICES_KEY,
     CONFIG_DIR,
@@ -115,34 +116,39 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
 
     stored = checkpoint.get(CONFIG_KEY) or {}
     choices = stored.get(CHOICES_KEY) or {}
-    summary: dict[str, Any] = {
-        "task_name": cfg.get("task_name"),
-        "stage": "test",
-        "iou_100": test.get("test/iou_100"),
-        "iou_50": test.get("test/iou_50"),
-        "iou_20": test.get("test/iou_20"),
-        "params_m": getattr(model, "params_m", None),
-        "eff_score": test.get("test/eff_score"),
-        "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
-        "experiment": choices.get("experiment"),
+    output_dir = str(cfg.paths.output_dir)
+    record = RunRecord(
+        task_name=cfg.get("task_name"),
+        stage="test",
+        iou_100=test.get("test/iou_100"),
+        iou_50=test.get("test/iou_50"),
+        iou_20=test.get("test/iou_20"),
+        params_m=getattr(model, "params_m", None),
+        eff_score=test.get("test/eff_score"),
+        test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        experiment=choices.get("experiment"),
         **model_fields(model, choices),
-        "seed": seed,
-        "train_seed": stored.get("seed"),
-        "steps": int(checkpoint.get("global_step", 0)),
-        "epochs": int(checkpoint.get("epoch", 0)),
-        "image_size": plain(run_cfg.data.get("image_size")),
-        "data_root": str(run_cfg.data.get("root")),
-        "wall_time_s": round(time.perf_counter() - start, 2),
-        "git_rev": git_revision(Path(__file__).resolve().parent),
-        "output_dir": str(cfg.paths.output_dir),
-        "run_dir": str(cfg.paths.output_dir),
-        "checkpoint": str(ckpt_path),
-        "ckpt_path": str(ckpt_path),
-        "bev_picture": None,
-        "metrics_json": str(Path(cfg.paths.output_dir) / METRICS_FILE),
-    }
-    write_metrics(summary["metrics_json"], summary)
-    print_summary(summary, title=f"bev360 eval of {Path(ckpt_path).name}")
+        neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
+        seed=seed,
+        train_seed=stored.get("seed"),
+        steps=int(checkpoint.get("global_step", 0)),
+        epochs=int(checkpoint.get("epoch", 0)),
+        precision=str(trainer.precision),
+        image_size=plain(run_cfg.data.get("image_size")),
+        batch_size=run_cfg.data.get("batch_size"),
+        data_root=str(run_cfg.data.get("root")),
+        wall_time_s=round(time.perf_counter() - start, 2),
+        git_rev=git_revision(Path(__file__).resolve().parent),
+        output_dir=output_dir,
+        run_dir=output_dir,
+        checkpoint=str(ckpt_path),
+        ckpt_path=str(ckpt_path),
+        bev_picture=None,
+        metrics_json=str(Path(output_dir) / METRICS_FILE),
+    )
+    write_metrics(record.metrics_json, record)
+    print_summary(record, title=f"bev360 eval of {Path(ckpt_path).name}")
+    summary = record.to_dict()
     metrics = {**test, **{k: v for k, v in summary.items() if not isinstance(v, dict)}}
     objects = {
         "cfg": run_cfg,
@@ -150,6 +156,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "model": model,
         "trainer": trainer,
         "summary": summary,
+        "record": record,
     }
     return metrics, objects
 

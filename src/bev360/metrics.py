@@ -25,9 +25,11 @@ class RangeIoU(Metric):
     a logit of exactly 0 is negative); the target is positive when > 0.5.
 
     ``compute()`` returns ``{"iou_100": …, "iou_50": …, "iou_20": …}`` over everything seen since the last
-    reset: ΣI / (eps + ΣU), and 0 when nothing was predicted or labelled in a crop (ΣU = 0). ``eps=1e-4``
-    reproduces the reference's denominator. ``double_count_last=True`` reproduces the reference bug of adding
-    the final batch's I/U a second time (§5.7); under DDP each process's last batch is then counted twice.
+    reset: ΣI / (eps + ΣU), and 0 when nothing was predicted or labelled in a crop (ΣU = 0); alongside them
+    ``precision_<range>`` and ``recall_<range>`` (see ``rates()``), so that under DDP all of them come from the
+    states torchmetrics has summed over processes. ``eps=1e-4`` reproduces the reference's denominator.
+    ``double_count_last=True`` reproduces the reference bug of adding the final batch's I/U a second time (§5.7);
+    under DDP each process's last batch is then counted twice.
     """
 
     is_differentiable = False
@@ -109,18 +111,26 @@ class RangeIoU(Metric):
         self.last_union = union
 
     def compute(self) -> dict[str, Tensor]:
-        """{"iou_<range>": ΣI / (eps + ΣU)} float32 scalars; 0 where ΣU = 0."""
+        """{"iou_<range>": ΣI / (eps + ΣU), "precision_<range>", "recall_<range>"}: float32 scalars, 0 if ΣU = 0."""
+        # torchmetrics syncs the states across processes around this call only, so the rates are computed here
+        # too: computed from the states afterwards, they would be the local process's.
         inter, union = self.intersection, self.union
         if self.double_count_last:
             inter, union = inter + self.last_intersection, union + self.last_union
         inter, union = inter.double(), union.double()
         iou = torch.where(union > 0, inter / (self.eps + union), torch.zeros_like(inter)).float()
-        return {name: iou[i] for i, name in enumerate(self.names)}
+        out = {name: iou[i] for i, name in enumerate(self.names)}
+        out.update(self._rates())
+        return out
 
     def rates(self) -> dict[str, Tensor]:
         """{"precision_<range>": ΣI / Σpredicted, "recall_<range>": ΣI / Σlabelled}: which side of the IoU a
         range loses on (0 where nothing was predicted / labelled). Each frame counts once, in every compat mode.
+        These are the rate entries of ``compute()``, so synced across processes like the IoUs.
         """
+        return {k: v for k, v in self.compute().items() if k.startswith(("precision_", "recall_"))}
+
+    def _rates(self) -> dict[str, Tensor]:
         inter = self.intersection.double()
         out = {}
         for key, denom in (("precision", self.predicted), ("recall", self.labelled)):
@@ -130,16 +140,9 @@ class RangeIoU(Metric):
         return out
 
 
-def eff_score(iou_100: float, params_m: float) -> float:
-    """Efficiency score 100·IoU₁₀₀ / parameters in millions (paper Table II scale: 0.326 at 8.40 M → 3.88)."""
-    iou_100, params_m = float(iou_100), float(params_m)
-    if not (0.0 <= iou_100 <= 1.0):
-        raise ValueError(f"eff_score: iou_100 must be a fraction in [0, 1] (not a percentage), got {iou_100}")
-    if not (math.isfinite(params_m) and params_m > 0):
-        raise ValueError(
-            f"eff_score: params_m must be a positive parameter count in millions, got {params_m}"
-        )
-    return 100.0 * iou_100 / params_m
+# The efficiency score belongs to the run record (metrics.json) schema, which must stay torch-free for the report;
+# one implementation, re-exported here for the model code.
+from bev360.record import eff_score as eff_score  # noqa: E402
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import base64
 import html
-import json
 import math
 import statistics
 import sys
@@ -28,9 +27,13 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
-METRICS_FILE = "metrics.json"
+from bev360.record import IOU_FIELDS, METRICS_FILE, PARAM_FIELDS, RecordError, RunRecord, read_record
+
+# The efficiency score of the run record, under the name the report has always offered.
+from bev360.record import eff_score as efficiency
+
 #: IoU keys of metrics.json, by square side length in metres (data_and_eval.md §5).
-IOU_KEYS = ("iou_100", "iou_50", "iou_20")
+IOU_KEYS = IOU_FIELDS
 RANGE_LABELS = {"iou_100": "IoU_100", "iou_50": "IoU_50", "iou_20": "IoU_20"}
 #: Fields that tell configurations apart in the tables; the last three only label a column when they vary.
 CONFIG_FIELDS = ("sampler", "backbone", "experiment", "stage", "compat")
@@ -38,30 +41,12 @@ DEFAULT_RUNS_DIR = "logs"
 DEFAULT_OPTUNA_DIR = Path("logs") / "optuna"
 PICTURE_MAX_SIDE = 256
 
-_FLOAT_KEYS = ("iou_100", "iou_50", "iou_20", "params_m", "eff_score", "gamma", "wall_time_s")
-_INT_KEYS = ("seed", "steps")
-_STR_KEYS = (
-    "sampler",
-    "backbone",
-    "loss",
-    "git_rev",
-    "run_dir",
-    "experiment",
-    "ckpt_path",
-    "bev_picture",
-    "stage",
-    "compat",
-)
 #: Okabe-Ito: distinguishable for colour-blind readers and in greyscale print.
 _PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#7F7F00", "#000000")
 
 
 class ReportWarning(UserWarning):
     """A metrics file, trial or picture the report skipped or corrected."""
-
-
-class _BadRecord(ValueError):
-    """One record failed validation; the message says which key and how to fix it."""
 
 
 # --------------------------------------------------------------------------------------------- records
@@ -73,52 +58,13 @@ def _note(issues: list[dict] | None, path: str, reason: str, kind: str = "skippe
         issues.append({"path": path, "reason": reason, "kind": kind})
 
 
-def efficiency(iou_100: float, params_m: float) -> float:
-    """Efficiency score 100·IoU_100 / parameters in millions (model_and_training.md §6.3)."""
-    # Same definition as bev360.metrics.eff_score (a test keeps them equal); that module imports torch, which a
-    # report over JSON files has no use for and which would add seconds to every report and notebook start.
-    if not (0.0 <= iou_100 <= 1.0) or not (math.isfinite(params_m) and params_m > 0):
-        raise ValueError(f"efficiency: need iou_100 in [0, 1] and params_m > 0, got {iou_100}, {params_m}")
-    return 100.0 * iou_100 / params_m
-
-
-def _validate(raw: Mapping[str, Any]) -> dict[str, Any]:
-    """The schema keys of one metrics.json / trial, checked; raises _BadRecord naming the key and the fix."""
-    out: dict[str, Any] = dict(raw)
-    for key in _FLOAT_KEYS:
-        value = raw.get(key)
-        if value is None:
-            continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise _BadRecord(f"`{key}` must be a finite number or null, got {value!r}")
-        out[key] = float(value)
-    for key in IOU_KEYS:
-        if out.get(key) is not None and not 0.0 <= out[key] <= 1.0:
-            raise _BadRecord(
-                f"`{key}` = {out[key]!r} is outside [0, 1]; write IoU as a fraction, not a percentage"
-            )
-    if out.get("params_m") is not None and out["params_m"] <= 0:
-        raise _BadRecord(
-            f"`params_m` must be the positive parameter count in millions, got {out['params_m']!r}"
+def _finished(record: RunRecord, source: str) -> dict[str, Any]:
+    """A checked run record as a plain dict, if it has an IoU; else RecordError (not a finished run)."""
+    if all(getattr(record, key) is None for key in IOU_KEYS):
+        raise RecordError(
+            "none of iou_100 / iou_50 / iou_20 is set; this is not a finished run's metrics", source
         )
-    if out.get("gamma") is not None and out["gamma"] < 0:
-        raise _BadRecord(f"`gamma` (focal-loss γ) must be ≥ 0, got {out['gamma']!r}")
-    for key in _INT_KEYS:
-        value = raw.get(key)
-        if value is None:
-            continue
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _BadRecord(f"`{key}` must be an integer or null, got {value!r}")
-        out[key] = value
-    for key in _STR_KEYS:
-        value = raw.get(key)
-        if value is not None and not isinstance(value, str):
-            raise _BadRecord(f"`{key}` must be a string or null, got {value!r}")
-    if all(out.get(key) is None for key in IOU_KEYS):
-        raise _BadRecord("none of iou_100 / iou_50 / iou_20 is set; this is not a finished run's metrics")
-    return out
+    return record.to_dict()
 
 
 def _check_eff_score(record: dict[str, Any], where: str, issues: list[dict] | None) -> None:
@@ -159,20 +105,9 @@ def read_metrics(path: str | Path, issues: list[dict] | None = None) -> dict[str
     """One run's metrics.json as a validated record, or None (with a ReportWarning and an entry in ``issues``)."""
     path = Path(path)
     try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        _note(issues, str(path), f"cannot read the file ({err})")
-        return None
-    except json.JSONDecodeError as err:
-        _note(issues, str(path), f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}")
-        return None
-    if not isinstance(raw, dict):
-        _note(issues, str(path), f"expected a JSON object of run metrics, got a JSON {type(raw).__name__}")
-        return None
-    try:
-        record = _validate(raw)
-    except _BadRecord as err:
-        _note(issues, str(path), str(err))
+        record = _finished(read_record(path), str(path))
+    except RecordError as err:
+        _note(issues, str(path), err.reason)
         return None
     record.update(origin="run", source=str(path))
     if not record.get("run_dir"):
@@ -264,22 +199,21 @@ def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -
     raw: dict[str, Any] = {}
     run_dir = trial.user_attrs.get("run_dir")
     if isinstance(run_dir, str) and (Path(run_dir) / METRICS_FILE).is_file():
-        # The run's own summary fills in what the trial did not store (sampler, backbone, picture, …).
+        # The run's own record fills in what the trial did not store (sampler, backbone, picture, …). A bad one
+        # is passed over: the trial's attributes stand alone, and collect_runs lists the file when it scans it.
         try:
-            loaded = json.loads((Path(run_dir) / METRICS_FILE).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            loaded = None
-        if isinstance(loaded, dict):
-            raw.update(loaded)
+            raw.update(read_record(Path(run_dir) / METRICS_FILE).to_dict())
+        except RecordError:
+            pass
     for name, value in trial.params.items():
-        key = name.rsplit(".", 1)[-1]  # "model.loss.gamma" → "gamma"
-        if key in _FLOAT_KEYS + _INT_KEYS + _STR_KEYS:
-            raw[key] = value
+        # Only parameters whose config key sets a record field ("model.loss.gamma" → gamma), by exact name.
+        if name in PARAM_FIELDS:
+            raw[PARAM_FIELDS[name]] = value
     raw.update(trial.user_attrs)
     try:
-        record = _validate(raw)
-    except _BadRecord as err:
-        _note(issues, where, str(err))
+        record = _finished(RunRecord.from_dict(raw, source=where), where)
+    except RecordError as err:
+        _note(issues, where, err.reason)
         return None
     record.update(
         origin="trial", source=where, study=study, storage=redact(url), trial=trial.number, value=trial.value

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig, open_dict
 
 from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
+from bev360.record import HEADLINE_FIELDS, RunRecord
 from bev360.runs import (
     CHOICES_KEY,
     CONFIG_DIR,
@@ -86,15 +88,14 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         trainer.test(model, datamodule=datamodule, ckpt_path=ckpt, weights_only=True)
         test_metrics = float_metrics(trainer.callback_metrics)
 
-    summary = run_summary(cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start)
-    summary.update(paths)
-    summary["run_dir"] = summary["output_dir"]
-    summary["ckpt_path"] = paths["best_checkpoint"] or paths["checkpoint"]
-    summary["metrics_json"] = str(Path(cfg.paths.output_dir) / METRICS_FILE)
-    write_metrics(summary["metrics_json"], summary)
-    publish_wandb_summary(loggers, summary)
+    record = run_summary(
+        cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start, checkpoints=paths
+    )
+    write_metrics(record.metrics_json, record)
+    publish_wandb_summary(loggers, record)
     if test_metrics or val_metrics:
-        print_summary(summary, title=f"bev360 {cfg.task_name}")
+        print_summary(record, title=f"bev360 {cfg.task_name}")
+    summary = record.to_dict()
     metrics = {**val_metrics, **test_metrics, **{k: v for k, v in summary.items() if not isinstance(v, dict)}}
     objects = {
         "cfg": cfg,
@@ -104,6 +105,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         "loggers": loggers,
         "trainer": trainer,
         "summary": summary,
+        "record": record,
     }
     return metrics, objects
 
@@ -114,29 +116,16 @@ def _best_checkpoint(trainer: L.Trainer) -> str | None:
     return path or None
 
 
-#: metrics.json keys copied into each W&B run's summary (as ``final/<key>``) so a workspace or a sweep's group
+#: Run-record fields copied into each W&B run's summary (as ``final/<field>``) so a workspace or a sweep's group
 #: table sorts and compares runs by IoU per range and efficiency score with no extra set-up.
-WANDB_SUMMARY_KEYS = (
-    "iou_100",
-    "iou_50",
-    "iou_20",
-    "eff_score",
-    "params_m",
-    "stage",
-    "sampler",
-    "backbone",
-    "loss",
-    "gamma",
-    "seed",
-    "steps",
-)
+WANDB_SUMMARY_KEYS = HEADLINE_FIELDS
 
 
-def publish_wandb_summary(loggers: list, summary: dict[str, Any]) -> None:
+def publish_wandb_summary(loggers: list, record: RunRecord) -> None:
     """Write the run's headline figures into the summary of every W&B logger (rank 0 only)."""
     from lightning.pytorch.loggers import WandbLogger
 
-    values = {f"final/{k}": summary[k] for k in WANDB_SUMMARY_KEYS if summary.get(k) is not None}
+    values = {f"final/{k}": v for k, v in record.headline(WANDB_SUMMARY_KEYS).items()}
     for logger in loggers:
         if isinstance(logger, WandbLogger) and L.fabric.utilities.rank_zero.rank_zero_only.rank == 0:
             logger.experiment.summary.update(values)
@@ -149,8 +138,12 @@ def run_summary(
     val: dict[str, float],
     test: dict[str, float],
     wall_time_s: float,
-) -> dict[str, Any]:
-    """The metrics.json record of one run: headline IoUs (test if run, else last validation) and provenance."""
+    checkpoints: Mapping[str, str | None] | None = None,
+) -> RunRecord:
+    """The run record (metrics.json) of one run: headline IoUs (test if run, else last validation), provenance.
+
+    ``checkpoints`` holds the ``checkpoint`` (last) and ``best_checkpoint`` paths of the fit, if any.
+    """
     stage = "test" if test else "val"
     source = test if test else val
     headline = {name: source.get(f"{stage}/{name}") for name in ("iou_100", "iou_50", "iou_20")}
@@ -158,28 +151,36 @@ def run_summary(
     choices = hydra_choices()
     pictures = [c for c in trainer.callbacks if isinstance(c, BEVPictureLogger)]
     picture = pictures[0].last_path if pictures else None
-    return {
-        "task_name": cfg.get("task_name"),
-        "experiment": choices.get("experiment"),
-        "stage": stage,
+    paths = dict(checkpoints or {})
+    last, best = paths.get("checkpoint"), paths.get("best_checkpoint")
+    output_dir = str(cfg.paths.output_dir)
+    return RunRecord(
+        task_name=cfg.get("task_name"),
+        experiment=choices.get("experiment"),
+        stage=stage,
         **headline,
-        "params_m": params_m,
-        "eff_score": source.get(f"{stage}/eff_score"),
-        "val": {k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
-        "test": {k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        params_m=params_m,
+        eff_score=source.get(f"{stage}/eff_score"),
+        val={k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
+        test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
         **model_fields(model, choices),
-        "neck": type(getattr(getattr(model, "net", None), "neck", None)).__name__,
-        "seed": cfg.get("seed"),
-        "steps": int(trainer.global_step),
-        "epochs": int(trainer.current_epoch),
-        "precision": str(trainer.precision),
-        "image_size": plain(cfg.data.get("image_size")),
-        "batch_size": cfg.data.get("batch_size"),
-        "wall_time_s": round(wall_time_s, 2),
-        "git_rev": git_revision(Path(__file__).resolve().parent),
-        "output_dir": str(cfg.paths.output_dir),
-        "bev_picture": str(picture) if picture is not None else None,
-    }
+        neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
+        seed=cfg.get("seed"),
+        steps=int(trainer.global_step),
+        epochs=int(trainer.current_epoch),
+        precision=str(trainer.precision),
+        image_size=plain(cfg.data.get("image_size")),
+        batch_size=cfg.data.get("batch_size"),
+        wall_time_s=round(wall_time_s, 2),
+        git_rev=git_revision(Path(__file__).resolve().parent),
+        output_dir=output_dir,
+        run_dir=output_dir,
+        ckpt_path=best or last,
+        checkpoint=last,
+        best_checkpoint=best,
+        metrics_json=str(Path(output_dir) / METRICS_FILE),
+        bev_picture=str(picture) if picture is not None else None,
+    )
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
