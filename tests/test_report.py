@@ -1,16 +1,18 @@
-"""The IoU-per-range report: reading runs and trials, Table II/III aggregation, the page, the CLI, a real browser."""
+"""The IoU-per-range report package: reading runs and trials, Table II/III, the figures, the page, the CLI, a
+real browser."""
 
 from __future__ import annotations
 
 import base64
+import fnmatch
 import json
-import math
 import re
 import shutil
 import statistics
 import subprocess
 import sys
 from html.parser import HTMLParser
+from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -19,6 +21,9 @@ import pytest
 
 import report_fixtures as fx
 from bev360 import report as R
+from bev360.report.__main__ import main
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(tmp: Path, **fields) -> dict:
@@ -211,14 +216,92 @@ def test_efficiency_table_and_best_runs():
     assert [r["iou_100"] for r in R.best_runs(runs, 3)] == [0.40, 0.38, 0.35]
 
 
-def test_nice_ticks_cover_the_range_with_round_steps():
-    for lo, hi in ((-0.3, 5.3), (21.1, 41.6), (0.0, 44.6), (0.001, 0.0042)):
-        ticks = R._nice_ticks(lo, hi)
-        assert lo <= ticks[0] and ticks[-1] <= hi and 3 <= len(ticks) <= 8
-        steps = np.diff(ticks)
-        assert np.allclose(steps, steps[0])
-        mantissa = steps[0] / 10 ** math.floor(math.log10(steps[0]))
-        assert any(math.isclose(mantissa, m) for m in (1, 2, 2.5, 5))
+# ---------------------------------------------------------------------------------------------- plots
+
+
+class _SvgPoints(HTMLParser):
+    """Per figure (``data-plot``): its viewBox, and the points of each series ``<g id="NAME-s<i>">`` as (x, y)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.points: dict[str, dict[str, list[tuple[float, float]]]] = {}
+        self.boxes: dict[str, list[float]] = {}
+        self._plot: str | None = None
+        self._groups: list[str | None] = []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "svg" and "data-plot" in a:
+            self._plot = a["data-plot"]
+            self.points[self._plot] = {}
+            self.boxes[self._plot] = [float(v) for v in a["viewbox"].split()]
+        elif tag == "g" and self._plot:
+            gid = a.get("id") or ""
+            series = gid if re.fullmatch(rf"{re.escape(self._plot)}-s\d+", gid) else None
+            self._groups.append(series)
+            if series:
+                self.points[self._plot][series] = []
+        elif tag == "use" and self._plot:
+            series = next((g for g in reversed(self._groups) if g), None)
+            if series:
+                self.points[self._plot][series].append((float(a["x"]), float(a["y"])))
+
+    def handle_endtag(self, tag):
+        if tag == "svg":
+            self._plot = None
+        elif tag == "g" and self._groups:
+            self._groups.pop()
+
+
+def _points(svg: str) -> _SvgPoints:
+    parsed = _SvgPoints()
+    parsed.feed(svg)
+    return parsed
+
+
+def test_gamma_plot_draws_one_point_per_gamma_and_configuration():
+    runs = [
+        _run(None, sampler="dense", gamma=g, seed=s, iou_100=0.3 + g / 100)
+        for g in (0.0, 1.0, 2.0)
+        for s in (0, 1)
+    ]
+    runs += [
+        _run(None, sampler="cf", gamma=2.0, iou_100=0.5),
+        _run(None, sampler="cf", loss="bce", iou_100=0.1),
+    ]
+    table = R.gamma_table(runs)
+    svg = R.gamma_plot_svg(table, "iou_100")
+    assert svg.startswith('<svg class="plot" data-plot="gamma-iou_100"')  # no XML prologue inside the page
+    points = _points(svg).points["gamma-iou_100"]
+    # Configurations in table order (cf, dense); BCE has no γ, so it has no point.
+    assert {k: len(v) for k, v in points.items()} == {"gamma-iou_100-s0": 1, "gamma-iou_100-s1": 3}
+    ys = [y for _, y in sorted(points["gamma-iou_100-s1"])]
+    assert ys[0] > ys[1] > ys[2]  # higher IoU is drawn higher (SVG y grows downwards)
+    assert R.gamma_plot_svg(table, "iou_100") == svg  # no date or random ids: the same table, the same SVG
+    with pytest.raises(ValueError, match="iou_100"):
+        R.gamma_plot_svg(table, "iou_10")
+
+
+def test_plots_without_data_say_so():
+    table = R.gamma_table([_run(None, iou_100=0.3)])  # γ not recorded
+    assert "no runs with a recorded γ" in R.gamma_plot_svg(table, "iou_50")
+    assert "no runs with params_m and iou_100" in R.efficiency_plot_svg([_run(None, params_m=None)])
+
+
+def test_efficiency_plot_starts_at_zero_and_shows_labels_as_written():
+    runs = [
+        _run(None, sampler="<b>$cf$", params_m=8.4, eff_score=4.0),
+        _run(None, sampler="dense", params_m=42.0, eff_score=1.0, seed=1),
+        _run(None, sampler="dense", params_m=42.0, eff_score=1.1, seed=2),
+    ]
+    svg = R.efficiency_plot_svg(runs)
+    parsed = _points(svg)
+    points = parsed.points["efficiency"]
+    assert sorted(len(v) for v in points.values()) == [1, 2]
+    # Neither markup nor mathtext: the label is escaped text, dollars and all.
+    assert "&lt;b&gt;$cf$ · r18" in svg and "<b>" not in svg
+    _, _, width, height = parsed.boxes["efficiency"]
+    assert all(0 <= x <= width and 0 <= y <= height for pts in points.values() for x, y in pts)
 
 
 # --------------------------------------------------------------------------------------------- Optuna
@@ -335,8 +418,8 @@ def test_render_html_is_self_contained(tmp_path):
     page = R.render_html(
         runs, trials, tmp_path / "r" / "index.html", studies=studies, issues=issues
     ).read_text()
-    # Offline: nothing fetched (the only URL is the SVG namespace, an identifier, not a request).
-    assert not re.search(r'(src|href)="(?!data:)', page)
+    # Offline: nothing fetched (the SVG namespaces are identifiers, #… references point inside the page).
+    assert not re.search(r'(src|href)="(?!data:|#)', page)
     assert "<link" not in page and "<script src" not in page
     pictures = _data_uris(page)
     assert len(pictures) == 3
@@ -349,6 +432,28 @@ def test_render_html_is_self_contained(tmp_path):
         assert str(bad) in page
     assert 'data-count="skipped">3<' in page and 'data-count="trials">4<' in page
     assert page.count('<svg class="plot"') == 4
+    # Four inline SVGs share one document: every id they refer to is defined exactly once.
+    refs = set(re.findall(r'href="#([^"]+)"', page)) | set(re.findall(r"url\(#([^)]+)\)", page))
+    assert refs and all(page.count(f' id="{ref}"') == 1 for ref in refs)
+
+
+def test_values_from_records_are_escaped_in_the_page(tmp_path):
+    evil = "<script>alert(1)</script>"
+    _write(tmp_path / "<script>x" / "metrics.json", _run(tmp_path, sampler=evil, experiment=evil, gamma=1.0))
+    (run,) = R.collect_runs(tmp_path)
+    page = R.render_html([run], [], tmp_path / "page.html", title="a <i>title</i>").read_text()
+    assert page.count("<script") == 1  # the page's own sort script, nothing from the record
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page and "&lt;script&gt;x" in page
+    assert "<title>a &lt;i&gt;title&lt;/i&gt;</title>" in page
+
+
+def test_templates_ship_in_the_wheel():
+    tomllib = pytest.importorskip("tomllib" if sys.version_info >= (3, 11) else "tomli")
+    patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    templates = [p.name for p in (resources.files("bev360.report") / "templates").iterdir()]
+    assert "page.html.j2" in templates
+    for name in templates:
+        assert any(fnmatch.fnmatch(f"templates/{name}", pat) for pat in patterns["bev360.report"]), name
 
 
 def test_render_html_without_runs_and_with_a_broken_picture(tmp_path):
@@ -370,17 +475,15 @@ def test_cli_writes_the_report(tmp_path, monkeypatch, capsys):
     fx.write_study(tmp_path / "logs" / "optuna" / "gamma.db", name="gamma")
     monkeypatch.chdir(tmp_path)
     # Default runs folder and default storage logs/optuna/<study>.db.
-    assert R.main(["--study", "gamma", "--out", "reports/index.html"]) == 0
+    assert main(["--study", "gamma", "--out", "reports/index.html"]) == 0
     assert "20 runs, 4 trials, 0 skipped" in capsys.readouterr().out
     page = (tmp_path / "reports" / "index.html").read_text()
     assert "optuna:gamma/trial 0" in page
     with pytest.raises(SystemExit) as exit_info:
-        R.main(
-            ["--study", "a", "--study", "b", "--storage", "x.db", "--storage", "y.db", "--storage", "z.db"]
-        )
+        main(["--study", "a", "--study", "b", "--storage", "x.db", "--storage", "y.db", "--storage", "z.db"])
     assert exit_info.value.code == 2
     with pytest.raises(SystemExit):
-        R.main(["--study", "missing"])
+        main(["--study", "missing"])
     assert "logs/optuna/missing.db" in capsys.readouterr().err
 
 
@@ -454,28 +557,27 @@ class _DomSummary(HTMLParser):
     def __init__(self) -> None:
         super().__init__()
         self.attrs: dict[str, dict] = {}
-        self.plots: dict[str, list[dict]] = {}
         self.gamma_rows: list[str] = []
         self.images: list[str] = []
-        self._plot: str | None = None
+        self.svg = ""  # the figures' markup as the browser holds it, for _SvgPoints
+        self._in_svg = 0
 
     def handle_starttag(self, tag, attrs):
         a = dict(attrs)
         if tag in ("html", "body"):
             self.attrs[tag] = a
-        elif tag == "svg" and "data-plot" in a:
-            self._plot = a["data-plot"]
-            self.plots[self._plot] = []
-        elif tag == "circle" and self._plot and "pt" in a.get("class", ""):
-            self.plots[self._plot].append(a)
         elif tag == "tr" and "data-gamma" in a:
             self.gamma_rows.append(a["data-gamma"])
         elif tag == "img":
             self.images.append(a.get("src", ""))
+        self._in_svg += tag == "svg"
+        if self._in_svg:
+            self.svg += self.get_starttag_text() or ""
 
     def handle_endtag(self, tag):
-        if tag == "svg":
-            self._plot = None
+        if self._in_svg:
+            self.svg += f"</{tag}>"
+        self._in_svg -= tag == "svg"
 
 
 @pytest.fixture(scope="module")
@@ -515,11 +617,14 @@ def test_report_renders_in_chromium(rendered):
     assert dom.gamma_rows == [f"{g:g}" for g in gammas]
     # One point per (configuration, γ) with runs; the trials' γ values only exist for coarse_fine.
     n_points = 2 * len(fx.GAMMAS) + len({t["gamma"] for t in trials} - set(fx.GAMMAS))
+    plots = _points(dom.svg)
+    assert sorted(plots.points) == sorted([f"gamma-{k}" for k in R.IOU_KEYS] + ["efficiency"])
+    for name, series in plots.points.items():
+        _, _, width, height = plots.boxes[name]
+        assert all(0 <= x <= width and 0 <= y <= height for pts in series.values() for x, y in pts), name
     for key in R.IOU_KEYS:
-        points = dom.plots[f"gamma-{key}"]
-        assert len(points) == n_points
-        assert all(0.0 <= float(p["data-iou"]) <= 1.0 for p in points)
-    assert len(dom.plots["efficiency"]) == len(fake.metrics) + len(trials)
+        assert sum(map(len, plots.points[f"gamma-{key}"].values())) == n_points
+    assert sum(map(len, plots.points["efficiency"].values())) == len(fake.metrics) + len(trials)
     assert len([src for src in dom.images if src.startswith("data:image/png;base64,")]) == 3
 
 

@@ -1,0 +1,261 @@
+"""Collecting the report's inputs: finished runs (``metrics.json``, read through ``bev360.record``) and the
+COMPLETE trials of Optuna studies, as plain dicts with the record's fields plus where each came from."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit, urlunsplit
+
+from bev360.record import IOU_FIELDS, METRICS_FILE, PARAM_FIELDS, RecordError, RunRecord, read_record
+
+# The efficiency score of the run record, under the name the report has always offered.
+from bev360.record import eff_score as efficiency
+
+#: IoU keys of metrics.json, by square side length in metres (docs/reference.md).
+IOU_KEYS = IOU_FIELDS
+
+
+class ReportWarning(UserWarning):
+    """A metrics file, trial or picture the report skipped or corrected."""
+
+
+def note(issues: list[dict] | None, path: str, reason: str, kind: str = "skipped") -> None:
+    """Warn about ``path`` and, when ``issues`` is given, list it there as ``{path, reason, kind}``."""
+    warnings.warn(f"{path}: {reason}", ReportWarning, stacklevel=3)
+    if issues is not None:
+        issues.append({"path": path, "reason": reason, "kind": kind})
+
+
+def _finished(record: RunRecord, source: str) -> dict[str, Any]:
+    """A checked run record as a plain dict, if it has an IoU; else RecordError (not a finished run)."""
+    if all(getattr(record, key) is None for key in IOU_KEYS):
+        raise RecordError(
+            "none of iou_100 / iou_50 / iou_20 is set; this is not a finished run's metrics", source
+        )
+    return record.to_dict()
+
+
+def _check_eff_score(record: dict[str, Any], where: str, issues: list[dict] | None) -> None:
+    """Fill in a missing eff_score; replace (and report) one that disagrees with its definition."""
+    iou, params = record.get("iou_100"), record.get("params_m")
+    if iou is None or params is None:
+        return
+    expected = efficiency(iou, params)
+    recorded = record.get("eff_score")
+    if recorded is not None and not math.isclose(recorded, expected, rel_tol=1e-3, abs_tol=1e-6):
+        note(
+            issues,
+            where,
+            f"eff_score {recorded:.4g} ≠ 100·iou_100/params_m = {expected:.4g}; the report uses the latter",
+            kind="corrected",
+        )
+    record["eff_score"] = expected
+
+
+def _resolve_picture(record: dict[str, Any], base: Path | None) -> None:
+    """Make ``bev_picture`` an absolute path when the file exists (relative to the run folder first)."""
+    pic = record.get("bev_picture")
+    if not pic:
+        record["bev_picture"] = None
+        return
+    candidates = [Path(pic)]
+    if not Path(pic).is_absolute():
+        candidates = [
+            d / pic for d in (base, Path(record["run_dir"]) if record.get("run_dir") else None) if d
+        ]
+        candidates.append(Path(pic))
+    found = next((c for c in candidates if c.is_file()), None)
+    record["bev_picture"] = str(found.resolve()) if found else None
+    record["bev_picture_missing"] = None if found else str(pic)
+
+
+def read_metrics(path: str | Path, issues: list[dict] | None = None) -> dict[str, Any] | None:
+    """One run's metrics.json as a validated record, or None (with a ReportWarning and an entry in ``issues``)."""
+    path = Path(path)
+    try:
+        record = _finished(read_record(path), str(path))
+    except RecordError as err:
+        note(issues, str(path), err.reason)
+        return None
+    record.update(origin="run", source=str(path))
+    if not record.get("run_dir"):
+        record["run_dir"] = str(path.parent)
+    _check_eff_score(record, str(path), issues)
+    _resolve_picture(record, path.parent)
+    return record
+
+
+def collect_runs(paths: str | Path | Iterable[str | Path], issues: list[dict] | None = None) -> list[dict]:
+    """Every valid metrics.json under ``paths`` (folders searched recursively, or files), as records.
+
+    Bad files are skipped with a ReportWarning and, when ``issues`` is given, an entry ``{path, reason, kind}``.
+    """
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files.extend(sorted(p.rglob(METRICS_FILE)))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise FileNotFoundError(
+                f"runs path {p} does not exist; pass the folder that holds the runs (default `logs/`, where "
+                "`python -m bev360.train` writes) or a metrics.json file"
+            )
+    seen: set[Path] = set()
+    records = []
+    for f in files:
+        if f.resolve() in seen:
+            continue
+        seen.add(f.resolve())
+        record = read_metrics(f, issues)
+        if record is not None:
+            records.append(record)
+    return sorted(records, key=_sort_key)
+
+
+def _sort_key(r: Mapping[str, Any]) -> tuple:
+    return (
+        str(r.get("sampler") or ""),
+        str(r.get("backbone") or ""),
+        -1.0 if r.get("gamma") is None else r["gamma"],
+        -1 if r.get("seed") is None else r["seed"],
+        str(r.get("source")),
+    )
+
+
+def storage_url(storage: str | Path) -> str:
+    """An existing Optuna storage as a URL (SQLAlchemy or ``journal:<file>``); a plain path means SQLite.
+
+    Missing files raise FileNotFoundError: opening one would create an empty study database, and the report
+    only reads.
+    """
+    text = str(storage)
+    if text.startswith("journal:"):
+        path = Path(text.removeprefix("journal:").removeprefix("//"))
+        if not path.is_file():
+            raise FileNotFoundError(f"Optuna storage {text}: no journal file at {path}; check --storage")
+        return text
+    if "://" not in text:
+        path = Path(text)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"Optuna storage {path} does not exist; run the study first "
+                "(`python -m bev360.train hparams_search=...`)"
+            )
+        return f"sqlite:///{path.resolve()}"
+    if text.startswith("sqlite:///") and text != "sqlite:///:memory:":
+        path = Path(text.removeprefix("sqlite:///"))
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"Optuna storage {text}: no database file at {path}; check --storage or run the study first"
+            )
+    return text
+
+
+def redact(url: str) -> str:
+    """A storage URL fit to print: any password replaced by ***."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
+def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -> dict[str, Any] | None:
+    where = f"optuna:{study}/trial {trial.number}"
+    raw: dict[str, Any] = {}
+    run_dir = trial.user_attrs.get("run_dir")
+    if isinstance(run_dir, str) and (Path(run_dir) / METRICS_FILE).is_file():
+        # The run's own record fills in what the trial did not store (sampler, backbone, picture, …). A bad one
+        # is passed over: the trial's attributes stand alone, and collect_runs lists the file when it scans it.
+        try:
+            raw.update(read_record(Path(run_dir) / METRICS_FILE).to_dict())
+        except RecordError:
+            pass
+    for name, value in trial.params.items():
+        # Only parameters whose config key sets a record field ("model.loss.gamma" → gamma), by exact name.
+        if name in PARAM_FIELDS:
+            raw[PARAM_FIELDS[name]] = value
+    raw.update(trial.user_attrs)
+    try:
+        record = _finished(RunRecord.from_dict(raw, source=where), where)
+    except RecordError as err:
+        note(issues, where, err.reason)
+        return None
+    record.update(
+        origin="trial", source=where, study=study, storage=redact(url), trial=trial.number, value=trial.value
+    )
+    _check_eff_score(record, where, issues)
+    _resolve_picture(record, Path(run_dir) if isinstance(run_dir, str) else None)
+    return record
+
+
+def collect_studies(
+    storage: str | Path, study_name: str | None = None, issues: list[dict] | None = None
+) -> tuple[list[dict], list[dict]]:
+    """COMPLETE trials of one study (or every study in ``storage``) as records, and one summary per study."""
+    import optuna
+
+    from bev360.study import open_storage
+
+    url = storage_url(storage)
+    opened = open_storage(url)
+    names = [s.study_name for s in optuna.get_all_study_summaries(opened, include_best_trial=False)]
+    if study_name is not None:
+        if study_name not in names:
+            raise KeyError(
+                f"no study {study_name!r} in {redact(url)}; studies there: {', '.join(names) or 'none'}"
+            )
+        names = [study_name]
+    trials: list[dict] = []
+    summaries: list[dict] = []
+    for name in names:
+        study = optuna.load_study(study_name=name, storage=opened)
+        frozen = study.get_trials(deepcopy=False)
+        states = {s.name: 0 for s in optuna.trial.TrialState}
+        for t in frozen:
+            states[t.state.name] += 1
+            if t.state == optuna.trial.TrialState.FAIL and issues is not None:
+                # Counted, not warned about: the sweep already logged it; the page lists why it failed.
+                reason = str(t.user_attrs.get("error") or "no error recorded")
+                issues.append(
+                    {"path": f"optuna:{name}/trial {t.number}", "reason": reason, "kind": "failed trial"}
+                )
+        kept = [
+            r
+            for t in frozen
+            if t.state == optuna.trial.TrialState.COMPLETE
+            and (r := _trial_record(t, name, url, issues)) is not None
+        ]
+        trials.extend(kept)
+        summaries.append(
+            {
+                "study": name,
+                "storage": redact(url),
+                "directions": [d.name.lower() for d in study.directions],
+                "n_trials": len(frozen),
+                "states": states,
+                "reported": len(kept),
+            }
+        )
+    return sorted(trials, key=_sort_key), summaries
+
+
+def collect_trials(
+    storage: str | Path, study_name: str | None = None, issues: list[dict] | None = None
+) -> list[dict]:
+    """COMPLETE trials of one study (or every study in ``storage``), with their user attrs, as records."""
+    return collect_studies(storage, study_name, issues)[0]
+
+
+def unique_records(runs: Sequence[dict], trials: Sequence[dict]) -> list[dict]:
+    """Runs plus the trials whose run folder is not among the runs (a trial and its metrics.json count once)."""
+    dirs = {Path(r["run_dir"]).resolve() for r in runs if r.get("run_dir")}
+    extra = [t for t in trials if not t.get("run_dir") or Path(t["run_dir"]).resolve() not in dirs]
+    return list(runs) + extra
