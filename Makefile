@@ -38,7 +38,7 @@ $(VENV)/bin/python:
 
 $(STAMP): pyproject.toml | $(VENV)/bin/python
 	$(PIP) install -q $(TORCH_PIN) || $(PIP) install -q "torch<2.15" "torchvision<0.30"
-	$(PIP) install -q -e ".[dev]"
+	$(PIP) install -q -e ".[dev]" --config-settings editable_mode=compat
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -1,5 +1,5 @@
 # Main training config: `python -m bev360.train [group=option ...] [key=value ...]`.
-# Groups after `_self_` override the keys below; `experiment=` and `debug=` come last so they win.
+# Groups after `_self_` override the keys below; `experiment=`, `hparams_search=` and `debug=` come last so they win.
 defaults:
   - _self_
   - data: synthetic
@@ -15,6 +15,8 @@ defaults:
   - hydra: default
   - compat: clean
   - experiment: null
+  # an Optuna study (`hparams_search=gamma_optuna`): the sweeper, its search space and the pruning callback
+  - hparams_search: null
   - debug: null
 
 task_name: train
@@ -28,8 +30,14 @@ test: true
 ckpt_path: null
 # The value train() returns to a sweeper (a key logged by BEVLitModule).
 optimized_metric: val/iou_100
-# torch.use_deterministic_algorithms via trainer.deterministic.
+# true: trainer.deterministic → torch.use_deterministic_algorithms(True), made warn-only when the model is set
+# up. Ops with a deterministic kernel use it (on CPU every op of the models has one, so CPU resumes are exact);
+# on CUDA grid_sample / bilinear interpolate backward have none and warn instead of raising (README "Determinism").
 deterministic: false
+# torch.set_float32_matmul_precision before fitting: null (leave torch's default, "highest"), highest, high or
+# medium. high / medium let fp32 matmuls on CUDA use TF32 (cuDNN convolutions do by default); medium also lets
+# oneDNN matmuls on CPU use bf16. For 32-true runs on GPU; bf16-mixed already runs matmuls in bf16.
+float32_matmul_precision: null
 
 # One geometry for everything: the model's lattice, the range crops of the metric and the target check.
 grid:

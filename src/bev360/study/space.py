@@ -1,0 +1,163 @@
+"""The search space of a study, written in Hydra's sweep syntax as hydra-optuna-sweeper users know it.
+
+``params`` maps an override key to ``interval(a, b)`` (float, or int when both ends are ints), ``range(a, b[,
+step])`` (the values a, a + step, … up to b inclusive), ``choice(x, y, …)`` or ``x,y,…`` (categorical), each with
+an optional ``tag(log, …)`` for a log scale; a plain value fixes the key for every trial.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import optuna
+from optuna.distributions import (
+    BaseDistribution,
+    CategoricalDistribution,
+    FloatDistribution,
+    IntDistribution,
+)
+
+
+class SearchSpaceError(ValueError):
+    """A search-space entry that cannot be used; the message names the key and the fix."""
+
+
+def hydra_value(value: Any) -> str:
+    """``value`` written as a Hydra override value (floats keep full precision, None is null)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """Searched keys with their Optuna distributions, and the keys every trial fixes."""
+
+    distributions: Mapping[str, BaseDistribution]
+    fixed: tuple[str, ...] = ()
+
+    @classmethod
+    def parse(cls, params: Mapping[str, Any] | None, arguments: Sequence[str] = ()) -> SearchSpace:
+        """``hydra.sweeper.params`` plus the command line's overrides (sweep syntax there is searched too)."""
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        parser = OverridesParser.create()
+        lines = [f"{key}={_param_text(key, value)}" for key, value in (params or {}).items()]
+        try:
+            parsed = parser.parse_overrides([*lines, *arguments])
+        except Exception as err:  # Hydra's OverrideParseException names the bad override
+            raise SearchSpaceError(f"hydra.sweeper.params: {err}") from err
+        distributions: dict[str, BaseDistribution] = {}
+        fixed: list[str] = []
+        for override in parsed:
+            key = override.get_key_element()
+            if override.is_sweep_override():
+                distributions[key] = _distribution(key, override)
+            else:
+                distributions.pop(key, None)  # a plain value on the command line fixes a searched key
+                fixed.append(override.input_line)
+        if not distributions:
+            raise SearchSpaceError(
+                "the study searches nothing: set hydra.sweeper.params, e.g. "
+                "`model.loss.gamma: interval(0.0, 5.0)` (see conf/hparams_search/gamma_optuna.yaml)"
+            )
+        return cls(distributions=distributions, fixed=tuple(fixed))
+
+    def suggest(self, trial: optuna.Trial) -> dict[str, Any]:
+        """Draw every searched key for ``trial`` (an enqueued trial gets its fixed values)."""
+        out = {}
+        for name, dist in self.distributions.items():
+            if isinstance(dist, FloatDistribution):
+                out[name] = trial.suggest_float(name, dist.low, dist.high, log=dist.log, step=dist.step)
+            elif isinstance(dist, IntDistribution):
+                out[name] = trial.suggest_int(name, dist.low, dist.high, log=dist.log, step=dist.step)
+            else:
+                out[name] = trial.suggest_categorical(name, list(dist.choices))
+        return out
+
+    def overrides(self, values: Mapping[str, Any]) -> list[str]:
+        """The Hydra overrides that set the searched keys to ``values``."""
+        return [f"{name}={hydra_value(values[name])}" for name in self.distributions]
+
+    def check_point(self, point: Mapping[str, Any], where: str) -> dict[str, Any]:
+        """An ``enqueue`` entry as parameters, checked against the space (searched keys, values in range)."""
+        if not isinstance(point, Mapping) or not point:
+            raise SearchSpaceError(f"{where} must be a non-empty mapping of searched keys to values")
+        unknown = sorted(set(point) - set(self.distributions))
+        if unknown:
+            raise SearchSpaceError(
+                f"{where}: {unknown} are not searched; hydra.sweeper.params searches {sorted(self.distributions)}"
+            )
+        out = {}
+        for name, value in point.items():
+            dist = self.distributions[name]
+            if isinstance(dist, CategoricalDistribution):
+                if value not in dist.choices:
+                    raise SearchSpaceError(f"{where}: {name}={value!r} is not one of {list(dist.choices)}")
+                out[name] = value
+                continue
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not dist.low <= value <= dist.high
+            ):
+                raise SearchSpaceError(
+                    f"{where}: {name}={value!r} must be a number in [{dist.low}, {dist.high}]"
+                )
+            out[name] = float(value) if isinstance(dist, FloatDistribution) else int(value)
+        return out
+
+
+def _param_text(key: str, value: Any) -> str:
+    if isinstance(value, str | int | float | bool):
+        return str(value)
+    raise SearchSpaceError(
+        f"hydra.sweeper.params.{key}: {value!r} is not a sweep expression; write e.g. interval(0.0, 5.0), "
+        "range(1, 8), choice(a, b) or a,b"
+    )
+
+
+def _distribution(key: str, override: Any) -> BaseDistribution:
+    """The Optuna distribution of one sweep override (interval / range / choice, optionally tagged log)."""
+    from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
+
+    sweep = override.value()
+    log = "log" in sweep.tags
+    unknown_tags = sorted(set(sweep.tags) - {"log"})
+    if unknown_tags:
+        raise SearchSpaceError(f"{key}: unknown tag(s) {unknown_tags}; the only tag understood is `log`")
+    if isinstance(sweep, IntervalSweep):
+        low, high = sweep.start, sweep.end
+        if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+            raise SearchSpaceError(f"{key}: interval({low}, {high}) needs finite ends with low <= high")
+        if log and low <= 0:
+            raise SearchSpaceError(f"{key}: a log-scale interval needs low > 0, got {low}")
+        if isinstance(low, int) and isinstance(high, int):
+            return IntDistribution(low, high, log=log)
+        return FloatDistribution(float(low), float(high), log=log)
+    if isinstance(sweep, RangeSweep):
+        start, stop, step = sweep.start, sweep.stop, sweep.step
+        if step is None or step <= 0 or stop < start:
+            raise SearchSpaceError(f"{key}: range({start}, {stop}, {step}) needs start <= stop and step > 0")
+        if log:
+            raise SearchSpaceError(f"{key}: a range has a step, which Optuna cannot combine with a log scale")
+        if all(isinstance(v, int) for v in (start, stop, step)):
+            return IntDistribution(start, stop, step=step)
+        return FloatDistribution(float(start), float(stop), step=float(step))
+    if isinstance(sweep, ChoiceSweep):
+        if log:
+            raise SearchSpaceError(f"{key}: `log` does not apply to a choice")
+        choices = tuple(sweep.list)
+        if not choices or not all(c is None or isinstance(c, bool | int | float | str) for c in choices):
+            raise SearchSpaceError(
+                f"{key}: choice(...) needs null, booleans, numbers or strings, got {choices}"
+            )
+        return CategoricalDistribution(choices)
+    raise SearchSpaceError(f"{key}: unsupported sweep {override.input_line!r}; use interval, range or choice")

@@ -1,0 +1,37 @@
+"""The schema of ``hydra.sweeper`` for the ``bev360_optuna`` sweeper, registered with Hydra's ConfigStore.
+
+No ``from __future__ import annotations`` here: Hydra imports plugin modules outside ``sys.modules`` while it scans
+them, and dataclasses then cannot resolve string annotations.
+"""
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+
+@dataclass
+class OptunaSweeperConf:
+    """Schema of ``hydra.sweeper`` (typed: a misspelt key or a wrong type fails at composition)."""
+
+    _target_: str = "hydra_plugins.bev360_optuna_sweeper.sweeper.OptunaSweeper"
+    # the sampler and pruner nodes reach the sweeper as config: it builds them (a sampler once per trial)
+    _recursive_: bool = False
+    study_name: str = "study"
+    storage: str | None = None
+    direction: str = "maximize"
+    n_trials: int = 20
+    sampler: Any = field(default_factory=lambda: {"_target_": "optuna.samplers.TPESampler"})
+    pruner: Any = None
+    params: dict[str, Any] | None = None
+    enqueue: list[Any] = field(default_factory=list)
+    workers: int = 1
+    timeout: float | None = None
+    max_failures: int | None = None
+    #: set on the processes that ``workers`` starts; not for users
+    worker: bool = False
+
+
+ConfigStore.instance().store(
+    group="hydra/sweeper", name="bev360_optuna", node=OptunaSweeperConf, provider="bev360"
+)
