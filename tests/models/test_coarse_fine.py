@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import copy
 import math
+from collections.abc import Iterator
 
 import pytest
 import torch
 import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.models.necks import AGPNeck
 from bev360.models.samplers.coarse_fine import CoarseFineSampler, SparseUNet
-from bev360.models.sparse import SparseBatchNorm, SparseLayout, SparseMap
+from bev360.models.sparse import DEBUG_CHECKS_ENV, SparseBatchNorm, SparseLayout, SparseMap
 
 GRID = BEVGrid(rows=40, cols=40, resolution=2.5)
 CAMERA = DualFisheyeCamera()
@@ -317,6 +321,146 @@ def test_sampled_points_are_the_camera_projected_lattice(camera):
     torch.testing.assert_close(pts[0, ..., 1], ((sel[..., 1] + 1) * h - 1) / 2, atol=1e-4, rtol=0)
 
 
+def _record_grid_sample(monkeypatch) -> list[tuple[torch.dtype, torch.Tensor]]:
+    """Patch F.grid_sample to record (input dtype, sampling grid) of every call."""
+    calls: list[tuple[torch.dtype, torch.Tensor]] = []
+    original = F.grid_sample
+
+    def recording(input, grid, *args, **kwargs):
+        calls.append((input.dtype, grid.detach().clone()))
+        return original(input, grid, *args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "grid_sample", recording)
+    return calls
+
+
+def test_sampling_positions_stay_float32_under_bf16_autocast(monkeypatch):
+    s = make_sampler()
+    feats = torch.randn(2, 128, *FEAT_HW).bfloat16()  # what a neck yields under bf16 autocast
+    idx = s.coarse_indices(2, feats.device)
+    calls = _record_grid_sample(monkeypatch)
+    want = [s.sample_points(feats.float(), i) for i in (idx, None)]  # fp32 reference, no autocast
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = [s.sample_points(feats, i) for i in (idx, None)]
+    assert len(calls) == 4
+    for (ref_dtype, ref_grid), (dtype, grid) in zip(calls[:2], calls[2:]):
+        assert ref_dtype == dtype == torch.float32 and grid.dtype == torch.float32
+        assert torch.equal(grid, ref_grid)  # the very fp32 positions, not bf16-rounded ones
+    # bf16 would have moved them: the test could fail.
+    assert not torch.equal(calls[2][1].bfloat16().float(), calls[2][1])
+    for g, w in zip(got, want):
+        assert g.dtype == torch.bfloat16
+        assert torch.equal(g, w.bfloat16())
+    # A whole training forward under autocast samples in fp32 as well.
+    calls.clear()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        s(feats)
+    assert len(calls) == 2 and all(d == torch.float32 and g.dtype == torch.float32 for d, g in calls)
+
+
+# ---------------------------------------------------------------------- host syncs
+#: aten ops that read device data on the host (item/bool/int/float all end in _local_scalar_dense) or build a
+#: tensor from host data (lift_fresh: torch.tensor(list), a host→device copy on CUDA).
+_SYNC_OPS = {
+    "aten._local_scalar_dense.default": "scalar read",
+    "aten.equal.default": "torch.equal",
+    "aten.nonzero.default": "nonzero",
+    "aten.masked_select.default": "masked_select",
+    "aten.lift_fresh.default": "host data",
+}
+
+
+class _HostReads(TorchDispatchMode):
+    """Counts device→host reads by kind, at the dispatcher (sees every op, whatever Python spelled it)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: collections.Counter[str] = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = str(func)
+        if name in _SYNC_OPS:
+            self.counts[_SYNC_OPS[name]] += 1
+        elif "unique" in name or (
+            name.startswith("aten.repeat_interleave") and "output_size" not in (kwargs or {})
+        ):
+            self.counts[name] += 1
+        elif name.startswith("aten.index.Tensor") and any(
+            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None
+        ):
+            self.counts["bool mask index"] += 1
+        return func(*args, **(kwargs or {}))
+
+
+@contextlib.contextmanager
+def count_host_reads(monkeypatch) -> Iterator[collections.Counter[str]]:
+    """Count host reads inside the block; tolist/cpu/numpy are patched too (on CPU they bypass the dispatcher)."""
+    mode = _HostReads()
+    with monkeypatch.context() as m:
+        for accessor in ("tolist", "cpu", "numpy"):
+            original = getattr(torch.Tensor, accessor)
+
+            def counted(self, *args, _name=accessor, _original=original, **kwargs):
+                mode.counts[_name] += 1
+                return _original(self, *args, **kwargs)
+
+            m.setattr(torch.Tensor, accessor, counted)
+        with mode:
+            yield mode.counts
+
+
+def test_host_read_counter_sees_every_kind_of_read(monkeypatch):
+    t = torch.arange(6.0)
+    with count_host_reads(monkeypatch) as counts:
+        bool(t[0] > 1), int(t[1]), float(t[2]), t[3].item(), t.tolist(), t.cpu(), t.numpy()
+        torch.equal(t, t), t.nonzero(), t[t > 2], torch.tensor([1.0])
+    assert counts == {
+        "scalar read": 4, "tolist": 1, "cpu": 1, "numpy": 1, "torch.equal": 1, "nonzero": 1,
+        "bool mask index": 1, "host data": 1,
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("compat", "conv_mode"), [("clean", "auto"), ("paper", "gather"), ("clean", "dense")]
+)
+def test_training_forward_reads_the_device_only_for_pooled_layouts(monkeypatch, compat, conv_mode):
+    monkeypatch.delenv(DEBUG_CHECKS_ENV, raising=False)
+    s = make_sampler(compat=compat, conv_mode=conv_mode)
+    feats = torch.randn(2, 128, *FEAT_HW)
+    with count_host_reads(monkeypatch) as counts:
+        s(feats)
+    # Three data-dependent pooled layouts per pass (coarse and fine): their site counts must come to the host.
+    assert counts == {"nonzero": 6}
+    s_coarse = make_sampler(compat=compat, conv_mode=conv_mode, n_fine=0)
+    with count_host_reads(monkeypatch) as counts:
+        s_coarse(feats)
+    assert counts == {"nonzero": 3}
+
+
+def test_eval_forward_reads_nothing_from_the_device(monkeypatch):
+    monkeypatch.delenv(DEBUG_CHECKS_ENV, raising=False)
+    s = make_sampler()
+    s.eval()
+    feats = torch.randn(2, 128, *FEAT_HW)
+    with torch.no_grad():
+        for autocast in (False, True, False):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                for _ in range(2):  # table built, then served from the cache
+                    with count_host_reads(monkeypatch) as counts:
+                        s(feats)
+                    assert counts == {}
+    assert s._embedding_cache is not None
+
+
+def test_debug_checks_flag_turns_the_data_checks_back_on(monkeypatch):
+    s = make_sampler()
+    feats = torch.randn(2, 128, *FEAT_HW)
+    monkeypatch.setenv(DEBUG_CHECKS_ENV, "1")
+    with count_host_reads(monkeypatch) as counts:
+        s(feats)
+    assert counts["nonzero"] == 6 and counts["scalar read"] > 0
+
+
 # ---------------------------------------------------------------------- selection
 def test_coarse_selection_per_sample_in_clean_shared_in_paper():
     for compat, shared in (("clean", False), ("paper", True)):
@@ -410,8 +554,19 @@ def test_dense_embedding_cache_is_reused_and_never_stale():
         t2 = s._dense_embedding()
         torch.testing.assert_close(t2, s.embedding(s.embed_coords))
         assert not torch.allclose(t2, t1)
-        # A raw .data write is caught too.
-        s.embedding.mlp[4].bias.data.add_(1.0)
+        # In-place writes bump the version counter, rebinding .data moves the storage, load_state_dict copies in.
+        bias = s.embedding.mlp[4].bias
+        bias.add_(1.0)
+        torch.testing.assert_close(s._dense_embedding(), s.embedding(s.embed_coords))
+        bias.data = bias.data + 1.0
+        torch.testing.assert_close(s._dense_embedding(), s.embedding(s.embed_coords))
+        state = {k: v + 0.5 for k, v in s.embedding.state_dict().items()}
+        s.embedding.load_state_dict(state)
+        torch.testing.assert_close(s._dense_embedding(), s.embedding(s.embed_coords))
+        # A write through .data has its own version counter, which the key cannot see: eval() drops the cache.
+        bias.data.add_(1.0)
+    s.eval()
+    with torch.no_grad():
         torch.testing.assert_close(s._dense_embedding(), s.embedding(s.embed_coords))
     # A table built under inference_mode serves later no_grad calls, and train() drops it.
     with torch.inference_mode():

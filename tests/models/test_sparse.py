@@ -8,12 +8,14 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from bev360.models.sparse import (
+    DEBUG_CHECKS_ENV,
     SparseBatchNorm,
     SparseInverseConv2d,
     SparseLayout,
     SparseMap,
     SparseMaxPool2d,
     SubMConv2d,
+    debug_checks_enabled,
     sparse_add,
     submanifold_conv2d,
 )
@@ -81,13 +83,45 @@ def test_neighbors_match_brute_force():
                 k += 1
 
 
-def test_layout_rejects_duplicates_and_out_of_range():
+def test_layout_rejects_duplicates_and_out_of_range_under_debug_checks(monkeypatch):
+    monkeypatch.setenv(DEBUG_CHECKS_ENV, "1")
+    assert debug_checks_enabled()
     with pytest.raises(ValueError, match="duplicate"):
         SparseLayout(torch.tensor([[0, 1, 1], [0, 1, 1]]), 1, (4, 4))
     with pytest.raises(ValueError, match="outside"):
         SparseLayout(torch.tensor([[0, 4, 1]]), 1, (4, 4))
+    with pytest.raises(ValueError, match="outside"):
+        SparseLayout(torch.tensor([[0, -1, 1]]), 1, (4, 4))
+
+
+def test_layout_checks_that_read_the_device_are_off_by_default(monkeypatch):
+    monkeypatch.delenv(DEBUG_CHECKS_ENV, raising=False)
+    assert not debug_checks_enabled()
+    monkeypatch.setenv(DEBUG_CHECKS_ENV, "0")
+    assert not debug_checks_enabled()
+    # Duplicates pass unnoticed without the flag (the check would read the device)...
+    SparseLayout(torch.tensor([[0, 1, 1], [0, 1, 1]]), 1, (4, 4))
+    # ...but the checks that need only shapes always run.
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         SparseLayout(torch.zeros(3, 2, dtype=torch.long), 1, (4, 4))
+    with pytest.raises(ValueError, match="duplicates"):
+        SparseLayout(torch.zeros(17, 3, dtype=torch.long), 1, (4, 4))
+
+
+@pytest.mark.parametrize("shape", [(7, 9), (8, 8), (1, 5)])
+def test_full_layout_equals_layout_of_an_all_true_mask_and_pools_alike(shape):
+    want = SparseLayout.from_mask(torch.ones(3, *shape, dtype=torch.bool))
+    got = SparseLayout.full(3, shape)
+    assert got.is_full and want.is_full
+    assert torch.equal(got.indices, want.indices) and torch.equal(got.index_map, want.index_map)
+    for _ in range(3):  # the shortcut in pooled() gives the nonzero-built layout at every level
+        ref = SparseLayout.from_mask(F.max_pool2d(torch.ones(3, 1, *want.shape), 3, 2, 1) > 0)
+        got, want = got.pooled(3, 2, 1), want.pooled(3, 2, 1)
+        assert torch.equal(want.indices, ref.indices)
+        assert got.is_full and got.shape == ref.shape
+        assert torch.equal(got.indices, ref.indices) and torch.equal(got.index_map, ref.index_map)
+    partial = SparseLayout.from_mask(torch.rand(2, 1, 6, 6) < 0.5)
+    assert not partial.is_full
 
 
 def test_sparse_map_dense_roundtrip():
@@ -184,6 +218,36 @@ def test_batch_norm_uses_active_sites_only():
     assert not torch.allclose(y.dense(), F.batch_norm(dense, None, None, training=True) * m)
 
 
+def test_batch_norm_wraps_a_batchnorm1d_that_sync_conversion_swaps():
+    bn = SparseBatchNorm(3)
+    assert not isinstance(bn, torch.nn.modules.batchnorm._BatchNorm)
+    assert isinstance(bn.norm, torch.nn.BatchNorm1d) and sum(p.numel() for p in bn.parameters()) == 6
+    assert set(bn.state_dict()) == {f"norm.{k}" for k in SparseBatchNorm._STATE_NAMES}
+    converted = torch.nn.SyncBatchNorm.convert_sync_batchnorm(torch.nn.Sequential(bn))[0]
+    assert type(converted) is SparseBatchNorm and isinstance(converted.norm, torch.nn.SyncBatchNorm)
+    x, _ = random_map(1, 6, 6, 3, 0.5)
+    x = x.with_features(x.features.float())
+    converted.eval()
+    assert isinstance(converted(x), SparseMap)
+
+
+def test_batch_norm_loads_checkpoints_of_the_former_flat_layout():
+    old = torch.nn.BatchNorm1d(4)  # the keys SparseBatchNorm had as a BatchNorm1d subclass
+    with torch.no_grad():
+        old.weight.copy_(torch.arange(4.0))
+        old.running_var.fill_(3.0)
+    old.num_batches_tracked.fill_(7)
+    bn = SparseBatchNorm(4)
+    bn.load_state_dict(old.state_dict())
+    torch.testing.assert_close(bn.weight, old.weight)
+    torch.testing.assert_close(bn.running_var, old.running_var)
+    assert int(bn.num_batches_tracked) == 7
+    # Nested, as inside the U-Net: the prefix is honoured.
+    parent = torch.nn.ModuleDict({"bn": SparseBatchNorm(4)})
+    parent.load_state_dict({f"bn.{k}": v for k, v in old.state_dict().items()})
+    torch.testing.assert_close(parent["bn"].weight, old.weight)
+
+
 # ---------------------------------------------------------------------- max-pool
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("shape", [(16, 16), (13, 11)])
@@ -223,9 +287,18 @@ def test_inverse_conv_rejects_incompatible_sizes_in_dense_mode():
         conv(coarse, fine.layout)
 
 
-def test_sparse_add_requires_same_sites():
+def test_sparse_add_requires_same_sites(monkeypatch):
     a, _ = random_map(1, 8, 8, 2, 0.3, seed=0)
     b, _ = random_map(1, 8, 8, 2, 0.3, seed=1)
+    assert a.layout.num_sites != b.layout.num_sites  # caught from the shapes alone
     torch.testing.assert_close(sparse_add(a, a).features, 2 * a.features)
     with pytest.raises(ValueError, match="same active sites"):
         sparse_add(a, b)
+    # Same number of sites elsewhere: only the debug check reads the site lists.
+    mask = a.layout.mask().flip(-1)
+    c = SparseMap(torch.randn(a.layout.num_sites, 2, dtype=torch.float64), SparseLayout.from_mask(mask))
+    copy = SparseMap(a.features, SparseLayout(a.layout.indices.clone(), 1, (8, 8)))
+    monkeypatch.setenv(DEBUG_CHECKS_ENV, "1")
+    with pytest.raises(ValueError, match="same active sites"):
+        sparse_add(a, c)
+    torch.testing.assert_close(sparse_add(a, copy).features, 2 * a.features)

@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bev360.models.norms import InstanceNorm2d
+
 #: Output channels of each head, in the order the losses consume them.
 HEAD_CHANNELS = {"seg": 1, "center": 1, "offset": 2}
 
@@ -26,7 +28,7 @@ class DenseHeads(nn.Module):
             {
                 name: nn.Sequential(
                     nn.Conv2d(in_channels, mid_channels, 3, padding=1, bias=False),
-                    nn.InstanceNorm2d(mid_channels),
+                    InstanceNorm2d(mid_channels),
                     nn.ReLU(inplace=True),
                     nn.Conv2d(mid_channels, out, 1, bias=True),
                 )

@@ -11,11 +11,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bev360.models.norms import InstanceNorm2d
+
 
 def _conv_in_relu(in_channels: int, out_channels: int) -> list[nn.Module]:
     return [
         nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False),
-        nn.InstanceNorm2d(out_channels),
+        InstanceNorm2d(out_channels),
         nn.ReLU(inplace=True),
     ]
 

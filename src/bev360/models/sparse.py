@@ -15,12 +15,19 @@ exact implementations:
 ``"auto"`` picks ``"gather"`` below ``dense_threshold`` occupancy and ``"dense"`` above. Both give the same numbers
 (up to float rounding); the tests check each against the §3.10 dense emulation.
 
+No op reads device data back to the host except the ``nonzero`` that lists a data-dependent active set
+(``SparseLayout.from_mask``); a layout that covers its whole grid (:meth:`SparseLayout.full`, and every pooling of
+one) needs none. The consistency checks that would read data (site bounds, duplicate sites, equal layouts in
+:func:`sparse_add`) run only when the environment variable ``BEV360_DEBUG_CHECKS`` is set to a true value
+(``1``, ``true``, ``yes``, ``on``): on a GPU each of them would stall the host until the device catches up.
+
 Weights use PyTorch's layouts (``SubMConv2d`` is an ``nn.Conv2d``, ``SparseInverseConv2d`` an
 ``nn.ConvTranspose2d``), so a dense network with the same weights is the reference computation.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -31,6 +38,14 @@ from torch import Tensor, nn
 #: Occupancy above which ``mode="auto"`` switches from the gather path to the masked-dense path.
 DENSE_THRESHOLD = 0.5
 CONV_MODES = ("auto", "gather", "dense")
+#: Environment variable that turns on the data-reading consistency checks (see the module docstring).
+DEBUG_CHECKS_ENV = "BEV360_DEBUG_CHECKS"
+
+
+def debug_checks_enabled() -> bool:
+    """Whether ``BEV360_DEBUG_CHECKS`` asks for the consistency checks that read device data on the host."""
+    # Read on every call, so a test or a debugging session can switch it without re-importing the module.
+    return os.environ.get(DEBUG_CHECKS_ENV, "").strip().lower() in ("1", "true", "yes", "on")
 
 
 def _pair(v: int | Sequence[int]) -> tuple[int, int]:
@@ -43,11 +58,20 @@ def _pair(v: int | Sequence[int]) -> tuple[int, int]:
 class SparseLayout:
     """Active sites of one BEV level: ``(N, 3)`` long ``[batch, row, col]`` indices on a ``B × H × W`` grid.
 
-    Sites must be unique; their order is the row order of the feature matrices living on this layout.
-    Neighbour tables are built on first use and cached on the layout.
+    Sites must be unique and inside the grid; their order is the row order of the feature matrices living on this
+    layout. Both rules are checked only under ``BEV360_DEBUG_CHECKS`` (the checks read the device). ``index_map``,
+    the (B, H, W) table of each cell's row (−1 where inactive), may be passed when the caller already has it; it is
+    trusted. Neighbour tables are built on first use and cached on the layout.
     """
 
-    def __init__(self, indices: Tensor, batch_size: int, shape: Sequence[int]) -> None:
+    def __init__(
+        self,
+        indices: Tensor,
+        batch_size: int,
+        shape: Sequence[int],
+        *,
+        index_map: Tensor | None = None,
+    ) -> None:
         if indices.dim() != 2 or indices.shape[1] != 3:
             raise ValueError(
                 f"SparseLayout indices must be (N, 3) [batch, row, col], got {tuple(indices.shape)}"
@@ -57,7 +81,13 @@ class SparseLayout:
         self.shape = (int(shape[0]), int(shape[1]))
         h, w = self.shape
         n = self.indices.shape[0]
-        if n:
+        if n > self.batch_size * h * w:
+            raise ValueError(
+                f"SparseLayout has {n} sites but a {self.batch_size}×{h}×{w} grid has only "
+                f"{self.batch_size * h * w} cells, so some are duplicates"
+            )
+        check = debug_checks_enabled()
+        if check and n:
             lo, hi = self.indices.amin(0), self.indices.amax(0)
             bound = torch.tensor([self.batch_size, h, w], device=hi.device)
             if bool((lo < 0).any()) or bool((hi >= bound).any()):
@@ -65,12 +95,25 @@ class SparseLayout:
                     f"SparseLayout indices fall outside the {self.batch_size}×{h}×{w} grid "
                     f"(min {lo.tolist()}, max {hi.tolist()})"
                 )
-        self.index_map = torch.full((self.batch_size, h, w), -1, dtype=torch.long, device=self.indices.device)
-        b, r, c = self.indices.unbind(1)
-        self.index_map[b, r, c] = torch.arange(n, device=self.indices.device)
-        if int((self.index_map >= 0).sum()) != n:
+        if index_map is None:
+            index_map = torch.full((self.batch_size, h, w), -1, dtype=torch.long, device=self.indices.device)
+            b, r, c = self.indices.unbind(1)
+            index_map[b, r, c] = torch.arange(n, device=self.indices.device)
+        self.index_map = index_map
+        if check and int((self.index_map >= 0).sum()) != n:
             raise ValueError("SparseLayout indices contain duplicate sites")
         self._cache: dict[tuple, object] = {}
+
+    @classmethod
+    def full(
+        cls, batch_size: int, shape: Sequence[int], device: torch.device | str | None = None
+    ) -> SparseLayout:
+        """Layout of every cell of a ``batch_size × H × W`` grid in raster order (as ``from_mask`` of all True)."""
+        h, w = int(shape[0]), int(shape[1])
+        flat = torch.arange(int(batch_size) * h * w, device=device)
+        # Built from the shape alone: no nonzero, hence no device→host sync, and the index map is the raster index.
+        indices = torch.stack((flat // (h * w), (flat // w) % h, flat % w), dim=1)
+        return cls(indices, batch_size, (h, w), index_map=flat.view(int(batch_size), h, w))
 
     @classmethod
     def from_mask(cls, mask: Tensor) -> SparseLayout:
@@ -91,6 +134,12 @@ class SparseLayout:
     @property
     def device(self) -> torch.device:
         return self.indices.device
+
+    @property
+    def is_full(self) -> bool:
+        """Whether every cell of the grid is active (known from the site count: sites are unique)."""
+        h, w = self.shape
+        return self.num_sites == self.batch_size * h * w
 
     @property
     def occupancy(self) -> float:
@@ -137,9 +186,15 @@ class SparseLayout:
         k, s, p = _pair(kernel_size), _pair(stride), _pair(padding)
         key = ("pooled", k, s, p)
         if key not in self._cache:
-            # A pool over the boolean occupancy: O(H·W) comparisons, no feature FLOPs.
-            m = F.max_pool2d(self.mask().to(torch.float32), k, s, p) > 0
-            self._cache[key] = SparseLayout.from_mask(m)
+            if self.is_full:
+                # Every window of a full grid holds an active cell (padding < kernel), so the output is full too.
+                (h, w), (kh, kw), (sh, sw), (ph, pw) = self.shape, k, s, p
+                out_shape = ((h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1)
+                self._cache[key] = SparseLayout.full(self.batch_size, out_shape, self.device)
+            else:
+                # A pool over the boolean occupancy: O(H·W) comparisons, no feature FLOPs.
+                m = F.max_pool2d(self.mask().to(torch.float32), k, s, p) > 0
+                self._cache[key] = SparseLayout.from_mask(m)
         return self._cache[key]  # type: ignore[return-value]
 
     def window_sources(
@@ -327,8 +382,13 @@ def sparse_relu(x: SparseMap) -> SparseMap:
 
 def sparse_add(x: SparseMap, y: SparseMap) -> SparseMap:
     """Sum of two maps on the same layout (skip connections)."""
-    if x.layout is not y.layout and not torch.equal(x.layout.indices, y.layout.indices):
-        raise ValueError("sparse_add needs both maps on the same active sites")
+    a, b = x.layout, y.layout
+    if a is not b:
+        # The site lists themselves are compared only under BEV360_DEBUG_CHECKS (torch.equal reads the device).
+        if (a.num_sites, a.batch_size, a.shape) != (b.num_sites, b.batch_size, b.shape) or (
+            debug_checks_enabled() and not torch.equal(a.indices, b.indices)
+        ):
+            raise ValueError("sparse_add needs both maps on the same active sites")
     return x.with_features(x.features + y.features)
 
 
@@ -407,9 +467,84 @@ class SparseMaxPool2d(nn.Module):
         )
 
 
-class SparseBatchNorm(nn.BatchNorm1d):
-    """BatchNorm whose batch statistics come from the active sites only (the zero-filled grid never enters)."""
+class SparseBatchNorm(nn.Module):
+    """BatchNorm whose batch statistics come from the active sites only (the zero-filled grid never enters).
 
-    def forward(self, x: SparseMap) -> SparseMap:  # type: ignore[override]
+    The statistics live in the child ``norm``, a plain ``nn.BatchNorm1d`` over the ``(N, C)`` feature matrix. Being
+    a wrapper rather than a BatchNorm subclass is what lets ``SyncBatchNorm.convert_sync_batchnorm`` (torch's,
+    Lightning's or timm's) swap ``norm`` for a ``SyncBatchNorm`` while this module keeps its sparse forward.
+    Checkpoints written when this class was a BatchNorm1d subclass (keys ``<name>.weight``, ...) still load: their
+    keys are renamed to ``<name>.norm.weight``, ... on load.
+    """
+
+    _STATE_NAMES = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+
+    def __init__(
+        self,
+        num_features: int,
+        eps: float = 1e-5,
+        momentum: float | None = 0.1,
+        affine: bool = True,
+        track_running_stats: bool = True,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        self.norm = nn.BatchNorm1d(
+            num_features, eps, momentum, affine, track_running_stats, device=device, dtype=dtype
+        )
+        self.register_load_state_dict_pre_hook(_rename_flat_batch_norm_keys)
+
+    # Read-only views of the inner BatchNorm, so code written against the BatchNorm1d subclass keeps working.
+    @property
+    def num_features(self) -> int:
+        return self.norm.num_features
+
+    @property
+    def eps(self) -> float:
+        return self.norm.eps
+
+    @property
+    def momentum(self) -> float | None:
+        return self.norm.momentum
+
+    @property
+    def weight(self) -> Tensor | None:
+        return self.norm.weight
+
+    @property
+    def bias(self) -> Tensor | None:
+        return self.norm.bias
+
+    @property
+    def running_mean(self) -> Tensor | None:
+        return self.norm.running_mean
+
+    @property
+    def running_var(self) -> Tensor | None:
+        return self.norm.running_var
+
+    @property
+    def num_batches_tracked(self) -> Tensor | None:
+        return self.norm.num_batches_tracked
+
+    def forward(self, x: SparseMap) -> SparseMap:
         """Normalise the (N, C) active features; running statistics update as for BatchNorm1d."""
-        return x.with_features(super().forward(x.features))
+        return x.with_features(self.norm(x.features))
+
+
+def _rename_flat_batch_norm_keys(
+    module: nn.Module,
+    state_dict: dict[str, Tensor],
+    prefix: str,
+    local_metadata: dict,
+    strict: bool,
+    missing_keys: list[str],
+    unexpected_keys: list[str],
+    error_msgs: list[str],
+) -> None:
+    """Load-state-dict pre-hook: ``<prefix>weight`` (the former flat layout) → ``<prefix>norm.weight``."""
+    for name in SparseBatchNorm._STATE_NAMES:
+        old, new = prefix + name, prefix + "norm." + name
+        if old in state_dict and new not in state_dict:
+            state_dict[new] = state_dict.pop(old)

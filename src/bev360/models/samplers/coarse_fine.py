@@ -12,6 +12,10 @@ the batch, fine truncation in raster order of the lattice index (not by score), 
 metres (x forward, y left, z **down**, the reference's frame, §1.2), which aliases to a handful of codes (§9.3.2).
 ``compat="clean"`` draws one permutation per sample, keeps the best-scoring fine pillars, and embeds grid
 coordinates normalised to [−1, 1] (``BEVGrid.normalized_coords``).
+
+Host syncs: a training forward reads the device only for the ``nonzero`` of each data-dependent pooled layout
+(3 per pass); an evaluation forward, whose layouts are all full grids, never does. The consistency checks that read
+the device run only under ``BEV360_DEBUG_CHECKS`` (``bev360.models.sparse``).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.models.heads import SparseHeads
@@ -43,6 +48,19 @@ from bev360.models.sparse import (
 COMPAT_MODES = ("clean", "paper")
 OUTPUT_KEYS = ("seg", "center", "offset")
 
+#: Optimizer steps taken in this process by any ``torch.optim.Optimizer``; part of the cached-embedding key.
+_optimizer_steps = 0
+
+
+def _count_optimizer_step(optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
+    global _optimizer_steps
+    _optimizer_steps += 1
+
+
+# Fused optimizers write parameters without bumping their version counters, so the cached evaluation embedding
+# cannot rely on those alone; a global post-step hook (host-side, no sync) marks every step instead.
+register_optimizer_step_post_hook(_count_optimizer_step)
+
 
 def fourier_frequencies(num_freqs: int) -> list[float]:
     """Frequencies b_k = 2^(k−1) in integer arithmetic: {0, 1, 2, 4, …} (b_0 = 0 as the reference, §3.4)."""
@@ -57,6 +75,9 @@ class FourierEmbedding(nn.Module):
         if num_freqs < 1:
             raise ValueError(f"FourierEmbedding needs num_freqs >= 1, got {num_freqs}")
         self.freqs = fourier_frequencies(num_freqs)
+        # A buffer, so the frequencies move with the module: building them per call from a list would copy from
+        # the host (a stream sync on CUDA) in every forward. Powers of two stay exact in any float dtype.
+        self.register_buffer("freq_table", torch.tensor(self.freqs, dtype=torch.float64), persistent=False)
         self.in_features = 3 * 2 * num_freqs
         self.mlp = nn.Sequential(
             nn.Linear(self.in_features, hidden_channels),
@@ -68,7 +89,7 @@ class FourierEmbedding(nn.Module):
 
     def encode(self, coords: Tensor) -> Tensor:
         """(..., 3) coordinates → (..., 6F) Fourier features, ordered [cos_0..cos_F−1, sin_0..sin_F−1] per axis."""
-        b = torch.tensor(self.freqs, dtype=torch.float64, device=coords.device)
+        b = self.freq_table.to(device=coords.device, dtype=torch.float64)
         # Phases reduced modulo one period in float64: b·p reaches 64·50 = 3200 cycles for raw metres, where
         # float32 would lose ~1e-3 rad; the exact aliasing of §9.3.2 then holds to rounding.
         cycles = coords.to(torch.float64)[..., None] * b
@@ -255,8 +276,8 @@ class CoarseFineSampler(nn.Module):
             bev_channels, mid_channels, fine_mode=conv_mode, dense_threshold=dense_threshold
         )
         self.heads = SparseHeads(bev_channels, bev_channels)
-        # (parameter copies, table, autocast state) of the last evaluation embedding, see _dense_embedding.
-        self._embedding_cache: tuple[list[Tensor], Tensor, tuple[bool, torch.dtype]] | None = None
+        # (key, tensors the key names, table) of the last evaluation embedding, see _dense_embedding.
+        self._embedding_cache: tuple[tuple, tuple[Tensor, ...], Tensor] | None = None
 
     @classmethod
     def default_neck(cls, in_channels: tuple[int, int]) -> nn.Module:
@@ -267,7 +288,7 @@ class CoarseFineSampler(nn.Module):
 
     # ------------------------------------------------------------------ module plumbing
     def train(self, mode: bool = True) -> CoarseFineSampler:
-        """Switch mode and drop the cached evaluation embedding."""
+        """Switch mode and drop the cached evaluation embedding (also ``eval()``, e.g. after a ``.data`` write)."""
         self._embedding_cache = None
         return super().train(mode)
 
@@ -335,33 +356,40 @@ class CoarseFineSampler(nn.Module):
         sites = torch.stack((bi, idx // self.grid.cols, idx % self.grid.cols), dim=-1).reshape(b * n, 3)
         return SparseLayout(sites, b, self.grid.shape)
 
-    def _all_pillars(self, batch_size: int, device: torch.device) -> Tensor:
-        return torch.arange(self.num_cells, device=device).expand(batch_size, -1)
+    def _embedding_key(self) -> tuple:
+        """Host-side fingerprint of everything the dense embedding table depends on; reads no device data."""
+        assert self.embedding is not None
+        tensors = [*self.embedding.parameters(), self.embed_coords]
+        device = tensors[0].device.type
+        autocast = (torch.is_autocast_enabled(device), torch.get_autocast_dtype(device))
+        # Per tensor: identity and storage address (a replaced parameter or a rebound .data), the version counter
+        # (in-place writes: load_state_dict's copy_, non-fused optimizers, no_grad updates), device and dtype.
+        # Fused optimizers bump no version counter, hence the process-wide optimizer step count.
+        return (
+            _optimizer_steps,
+            autocast,
+            tuple((id(t), t.data_ptr(), t._version, t.device, t.dtype, t.shape) for t in tensors),
+        )
 
     def _dense_embedding(self) -> Tensor:
-        """(R·C, H, C) embedding of every lattice point; cached while parameters stay bit-identical and no grad."""
+        """(R·C, H, C) embedding of every lattice point; cached in evaluation while its inputs stay unchanged.
+
+        The cache key (``_embedding_key``) sees optimizer steps, in-place writes, replaced tensors, device, dtype
+        and autocast changes, without a device→host read. An in-place write through ``.data`` (which has its own
+        version counter) is invisible to it: call ``eval()`` after one, as ``train()``/``eval()`` drop the cache.
+        """
         assert self.embedding is not None
         if self.training or torch.is_grad_enabled():
             return self.embedding(self.embed_coords)
-        params = [p.detach() for p in self.embedding.parameters()]
-        autocast = (
-            torch.is_autocast_enabled(params[0].device.type),
-            torch.get_autocast_dtype(params[0].device.type),
-        )
+        key = self._embedding_key()
         cache = self._embedding_cache
-        if (
-            cache is not None
-            and cache[2] == autocast
-            and all(
-                a.device == p.device and a.dtype == p.dtype and torch.equal(a, p)
-                for a, p in zip(cache[0], params)
-            )
-        ):
-            return cache[1]
-        # The key is a copy of the parameters themselves (111k numbers): an optimizer step, load_state_dict or a
-        # .data write all change them, whatever the version counters say (fused optimizers do not bump them).
+        if cache is not None and cache[0] == key:
+            return cache[2]
         table = self.embedding(self.embed_coords)
-        self._embedding_cache = ([p.clone() for p in params], table, autocast)
+        # The key holds id()s and addresses: keeping detached aliases of the tensors alive in the cache entry means
+        # neither can be reused by another tensor while the entry stands.
+        aliases = tuple(t.detach() for t in [*self.embedding.parameters(), self.embed_coords])
+        self._embedding_cache = (key, aliases, table)
         return table
 
     def sample_points(self, feats: Tensor, idx: Tensor | None) -> Tensor:
@@ -377,10 +405,14 @@ class CoarseFineSampler(nn.Module):
         else:
             n = idx.shape[1]
             uv = self.lattice_uv[idx].reshape(b, n * n_h, 1, 2)
-        pts = F.grid_sample(
-            feats, uv.to(feats.dtype), mode="bilinear", padding_mode="zeros", align_corners=False
-        )
-        return pts.reshape(b, c, n, n_h).permute(0, 2, 3, 1)
+        # Sample in fp32 (or wider) even under autocast, as DenseSampler.lift: bf16 coordinates would be off by up to
+        # 0.16 feature cells and collapse distinct positions, and autocast would run grid_sample itself in bf16.
+        work = torch.promote_types(feats.dtype, torch.float32)
+        with torch.autocast(device_type=feats.device.type, enabled=False):
+            pts = F.grid_sample(
+                feats.to(work), uv.to(work), mode="bilinear", padding_mode="zeros", align_corners=False
+            )
+        return pts.reshape(b, c, n, n_h).permute(0, 2, 3, 1).to(feats.dtype)
 
     def pillar_features(self, feats: Tensor, idx: Tensor | None) -> Tensor:
         """(B, C, h, w) features, (B, N) flat pillar indices (None = all) → (B, N, bev_channels) pillar vectors."""
@@ -415,7 +447,8 @@ class CoarseFineSampler(nn.Module):
     def _pass(self, feats: Tensor, idx: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
         b = feats.shape[0]
         pillars = self.pillar_features(feats, idx)  # (B, N, 128)
-        layout = self._layout(self._all_pillars(b, feats.device) if idx is None else idx)
+        # All pillars: a full layout, whose pooled levels are full too, so no level needs a nonzero (host sync).
+        layout = SparseLayout.full(b, self.grid.shape, feats.device) if idx is None else self._layout(idx)
         y = self.unet(SparseMap(pillars.reshape(-1, pillars.shape[-1]), layout))
         return self._heads(y), layout.mask()
 

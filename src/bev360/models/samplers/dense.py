@@ -14,6 +14,7 @@ from torchvision.models import resnet18
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.models.heads import DenseHeads
 from bev360.models.necks import UpsampleConcatNeck
+from bev360.models.norms import InstanceNorm2d
 
 COMPAT_MODES = ("clean", "paper")
 
@@ -31,7 +32,7 @@ class UpsamplingAdd(nn.Module):
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, 1, bias=False)
-        self.norm = nn.InstanceNorm2d(out_channels)
+        self.norm = InstanceNorm2d(out_channels)
 
     def forward(self, x: Tensor, skip: Tensor) -> Tensor:
         """(B, in, h, w) and skip (B, out, ≈2h, ≈2w) → (B, out, skip size)."""
@@ -105,7 +106,7 @@ class DenseSampler(nn.Module):
         self.register_buffer("sampling_grid", dense_sampling_grid(grid, camera), persistent=False)
         self.compressor = nn.Sequential(
             nn.Conv2d(self.in_channels * grid.num_heights, bev_channels, 3, padding=1, bias=False),
-            nn.InstanceNorm2d(bev_channels),
+            InstanceNorm2d(bev_channels),
             nn.GELU(),
         )
         self.decoder = BEVUNet(bev_channels)
