@@ -11,7 +11,7 @@ FRAMES ?= 480
 SEED ?= 0
 PYTEST_ARGS ?=
 # Sweeps (see README "Sweeps and dashboards"). `make sweep`: the quickstart at 192 × 384, 3 epochs, no test;
-# the spec's enqueued γ = 0, 5, 2, 1 run first (raise SWEEP_TRIALS to let TPE go on from there).
+# conf/hparams_search/gamma_optuna.yaml enqueues γ = 0, 5, 2, 1 first (raise SWEEP_TRIALS to let TPE go on from there).
 SAMPLER ?= dense
 BACKBONE ?= resnet18
 GRID_ARGS ?=
@@ -31,6 +31,7 @@ help:
 	@echo "make train    - generate the synthetic set if missing, train the quickstart, evaluate"
 	@echo "make data     - generate the default synthetic dataset into $(DATA_DIR)"
 	@echo "make lint     - ruff check + format check"
+	@echo "make gpu-check - on one CUDA GPU: smoke trainings, bench of the paper presets, CPU parity (<= 8 min)"
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -66,11 +67,15 @@ data: install
 train: install
 	$(PY) -m bev360.train experiment=quickstart
 
+# Refuses (exit 2) without CUDA; writes logs/gpu_check/gpu_check.json (README "GPU check").
+gpu-check: install
+	$(PY) -m bev360.gpu_check
+
 sweep-grid: install
 	$(PY) -m bev360.train --config-dir sweeps --config-name gamma_grid sampler=$(SAMPLER) backbone=$(BACKBONE) $(GRID_ARGS)
 
 sweep: install
-	$(PY) -m bev360.sweep --spec sweeps/gamma_optuna.yaml --study $(STUDY) --n-trials $(SWEEP_TRIALS) --workers $(SWEEP_WORKERS) --storage $(STORAGE) $(SWEEP_ARGS) -- $(QUICK_SWEEP)
+	$(PY) -m bev360.train hparams_search=gamma_optuna hydra.sweeper.study_name=$(STUDY) hydra.sweeper.n_trials=$(SWEEP_TRIALS) hydra.sweeper.workers=$(SWEEP_WORKERS) hydra.sweeper.storage=$(STORAGE) $(QUICK_SWEEP) $(SWEEP_ARGS)
 
 report: install
 	$(PY) -m bev360.report $(RUNS) --out reports/index.html

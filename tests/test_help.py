@@ -14,7 +14,7 @@ COMMANDS = {
     "bench": "bench:",
     "data": "synth",
     "report": "--out",
-    "sweep": "--spec",
+    "sweep": "hparams_search",
 }
 
 

@@ -34,4 +34,4 @@ def test_config_and_spec_folders_map_to_the_repository_ones():
     assert "*.yaml" in tool["package-data"]["*"]
     # in a checkout the code reads the repository's folders (an installed wheel reads its own copies)
     assert CONFIG_DIR == REPO / "conf" and SWEEPS_DIR == REPO / "sweeps"
-    assert (CONFIG_DIR / "train.yaml").is_file() and (SWEEPS_DIR / "gamma_optuna.yaml").is_file()
+    assert (CONFIG_DIR / "train.yaml").is_file() and (SWEEPS_DIR / "gamma_grid.yaml").is_file()

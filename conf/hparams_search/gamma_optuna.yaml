@@ -14,7 +14,7 @@ optimized_metric: val/iou_100
 
 callbacks:
   optuna_pruning:
-    _target_: bev360.study.TrialPruning
+    _target_: bev360.study.pruning.TrialPruning
     monitor: ${optimized_metric}
 
 hydra:

@@ -2,10 +2,10 @@
 
 The Hydra Sweeper that drives it is ``hydra_plugins.bev360_optuna_sweeper.OptunaSweeper`` (Hydra only loads
 sweepers from the ``hydra_plugins`` namespace); everything it does with Optuna lives here, so the report and
-the tests use the same code.
+the tests use the same code. The pruning callback (``bev360.study.pruning``, which imports Lightning) is not
+imported here, so reading a study stays light.
 """
 
-from bev360.study.pruning import TrialPruning, active_trial, current_trial
 from bev360.study.space import SearchSpace, SearchSpaceError, hydra_value
 from bev360.study.storage import default_storage, open_storage
 from bev360.study.trials import (
@@ -22,9 +22,6 @@ __all__ = [
     "FINISHED",
     "SearchSpace",
     "SearchSpaceError",
-    "TrialPruning",
-    "active_trial",
-    "current_trial",
     "default_storage",
     "enqueue_missing",
     "fail_dead_local_trials",

@@ -13,7 +13,7 @@ the sweep stops with an error; null: n_trials).
 Each trial is one Hydra job launched by the configured launcher (the local one by default) into
 ``hydra.sweep.dir/hydra.sweep.subdir`` — ``<log_dir>/optuna/<study>/trial_<n>`` in ``conf/hparams_search`` — and
 returns the task's ``optimized_metric``. A trial that raises is recorded FAIL with its error and the study goes on;
-one the pruner stops (``bev360.study.TrialPruning``) is PRUNED; the headline numbers of its run record
+one the pruner stops (``bev360.study.pruning.TrialPruning``) is PRUNED; the headline numbers of its run record
 (``metrics.json``) become its user attributes.
 """
 
@@ -220,7 +220,8 @@ class OptunaSweeper(Sweeper):
         from optuna.trial import TrialState
 
         from bev360.record import METRICS_FILE, SCORE_FIELDS, read_record
-        from bev360.study import FINISHED, active_trial, worker_tag
+        from bev360.study import FINISHED, worker_tag
+        from bev360.study.pruning import active_trial
 
         trial = study.ask()
         trial.set_user_attr("worker", worker_tag())

@@ -1,0 +1,63 @@
+"""A Hydra app on the real conf/ whose task stands in for training: ``python -m sweeper_task hparams_search=...``.
+
+Its objective is a smooth function of γ; it writes a run record as ``bev360.train`` does, reports to the running
+trial's pruner like ``TrialPruning`` after one "epoch", and fails on request (environment variables below).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import hydra
+import optuna
+from omegaconf import DictConfig
+
+from bev360.config import CONFIG_DIR
+from bev360.record import RunRecord, write_record
+
+
+def objective(gamma: float) -> float:
+    """The stand-in IoU: best at γ = 1.5."""
+    return 0.5 - 0.02 * (gamma - 1.5) ** 2
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
+def main(cfg: DictConfig) -> float:
+    """Write calls.txt and metrics.json into the job's run dir and return the objective."""
+    gamma = float(cfg.model.loss.gamma)
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "calls.txt", "a") as f:  # one line per call: a trial run twice shows two
+        f.write(f"{os.getpid()}\n")
+    time.sleep(float(os.environ.get("FAKE_TRAIN_SLEEP", "0")))
+    if f"{gamma:g}" in os.environ.get("FAIL_GAMMAS", "").split(","):
+        raise RuntimeError(f"CUDA out of memory (simulated) at gamma {gamma:g}")
+    iou = objective(gamma)
+    from bev360.study.pruning import current_trial
+
+    trial = current_trial()
+    trial.report(iou, step=0)
+    if trial.should_prune():
+        raise optuna.TrialPruned(f"pruned at epoch 0 (val/iou_100 {iou:.3f})")
+    if os.environ.get("CORRUPT_RECORD"):
+        (out / "metrics.json").write_text("{ not json")
+    else:
+        write_record(
+            out / "metrics.json",
+            RunRecord(
+                iou_100=iou,
+                iou_50=iou + 0.1,
+                iou_20=iou + 0.2,
+                params_m=2.0,
+                eff_score=50 * iou,
+                stage="val",
+                gamma=gamma,
+            ),
+        )
+    return iou
+
+
+if __name__ == "__main__":
+    main()
