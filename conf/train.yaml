@@ -32,7 +32,8 @@ ckpt_path: null
 optimized_metric: val/iou_100
 # true: trainer.deterministic → torch.use_deterministic_algorithms(True), made warn-only when the model is set
 # up. Ops with a deterministic kernel use it (on CPU every op of the models has one, so CPU resumes are exact);
-# on CUDA grid_sample / bilinear interpolate backward have none and warn instead of raising (README "Determinism").
+# on CUDA grid_sample / bilinear interpolate backward have none and warn instead of raising (see the README,
+# "Determinism, GPUs and several processes").
 deterministic: false
 # torch.set_float32_matmul_precision before fitting: null (leave torch's default, "highest"), highest, high or
 # medium. high / medium let fp32 matmuls on CUDA use TF32 (cuDNN convolutions do by default); medium also lets

@@ -15,6 +15,12 @@ from bev360.metrics import RangeIoU, count_parameters, eff_score
 SMALL = BEVGrid(rows=40, cols=40, resolution=2.5)
 #: Crops of SMALL written out by hand: a 100/50/20 m square at 2.5 m per cell is 40/20/8 cells, centred.
 SMALL_CROPS = {"iou_100": slice(0, 40), "iou_50": slice(10, 30), "iou_20": slice(16, 24)}
+RATE_KEYS = {f"{k}_{r}" for k in ("precision", "recall") for r in (100, 50, 20)}
+
+
+def _ious(values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The IoU entries of a RangeIoU.compute() result."""
+    return {k: v for k, v in values.items() if k.startswith("iou_")}
 
 
 def _random_batches(
@@ -82,7 +88,7 @@ def test_ratio_of_sums_matches_numpy() -> None:
         metric.update(logits, target)
     out = metric.compute()
     expected = _numpy_ratio_of_sums(batches)
-    assert set(out) == set(expected)
+    assert set(out) == set(expected) | RATE_KEYS
     for name, value in expected.items():
         assert 0.05 < value < 0.95  # a non-degenerate check
         assert out[name].dtype == torch.float32
@@ -95,7 +101,10 @@ def test_precision_and_recall_per_range_match_numpy() -> None:
     for logits, target in batches:
         metric.update(logits, target)
     rates = metric.rates()
-    assert set(rates) == {f"{k}_{r}" for k in ("precision", "recall") for r in (100, 50, 20)}
+    assert set(rates) == RATE_KEYS
+    # compute() carries the same rates (the entries DDP syncs)
+    computed = metric.compute()
+    assert all(torch.equal(computed[k], rates[k]) for k in RATE_KEYS)
     for name, s in SMALL_CROPS.items():
         r = name.removeprefix("iou_")
         p = np.concatenate([lg.numpy()[:, 0, s, s] > 0 for lg, _ in batches])
@@ -150,7 +159,7 @@ def test_empty_union_gives_zero_and_eps_matches_reference() -> None:
     ref.update(logits, target)
     inter, union = ref.intersection.double(), ref.union.double()
     expected = inter / (1e-4 + union)
-    got = torch.stack(list(ref.compute().values())).double()
+    got = torch.stack(list(_ious(ref.compute()).values())).double()
     torch.testing.assert_close(got, expected, rtol=1e-6, atol=0)
     assert not torch.equal(got, (inter / union))
 
@@ -178,7 +187,7 @@ def test_forward_returns_batch_value_and_keeps_running_totals() -> None:
         for name, value in expected_batch.items():
             assert batch_value[name].item() == pytest.approx(value, rel=1e-6)
     expected = _numpy_ratio_of_sums(batches, repeat_last=True)
-    for name, value in metric.compute().items():
+    for name, value in _ious(metric.compute()).items():
         assert value.item() == pytest.approx(expected[name], rel=1e-6)
 
 
@@ -190,7 +199,7 @@ def test_reset_clears_everything() -> None:
     assert metric.intersection.sum() == 0 and metric.last_union.sum() == 0
     metric.update(*second)
     expected = _numpy_ratio_of_sums([second])
-    for name, value in metric.compute().items():
+    for name, value in _ious(metric.compute()).items():
         assert value.item() == pytest.approx(expected[name], rel=1e-6)
 
 
@@ -234,12 +243,16 @@ def _ddp_worker(rank: int, world_size: int, init_file: str, out_dir: str) -> Non
     try:
         plain = RangeIoU(grid=SMALL)
         legacy = RangeIoU(grid=SMALL, double_count_last=True)
+        local = RangeIoU(grid=SMALL, sync_on_compute=False)  # this rank's batches only, for contrast
         for logits, target in _random_batches(6, seed=11)[rank::world_size]:
             plain.update(logits, target)
             legacy.update(logits, target)
+            local.update(logits, target)
         values = {
             "plain": {k: v.item() for k, v in plain.compute().items()},
+            "rates": {k: v.item() for k, v in plain.rates().items()},
             "legacy": {k: v.item() for k, v in legacy.compute().items()},
+            "local": {k: v.item() for k, v in local.compute().items()},
         }
         torch.save(values, f"{out_dir}/rank{rank}.pt")
     finally:
@@ -256,13 +269,21 @@ def test_ddp_two_processes_match_single_process(tmp_path) -> None:
     for logits, target in batches:
         single.update(logits, target)
     expected = {k: v.item() for k, v in single.compute().items()}
+    assert set(expected) == set(SMALL_CROPS) | RATE_KEYS
     # Under DDP the reference double count repeats every process's last batch (here batches 4 and 5).
     expected_legacy = _numpy_ratio_of_sums([*batches, batches[4], batches[5]])
     for rank in range(2):
         got = torch.load(tmp_path / f"rank{rank}.pt")
+        # IoUs, precision and recall: all the single-process values, on every rank
         for name, value in expected.items():
             assert got["plain"][name] == pytest.approx(value, rel=1e-6)
+        for name in RATE_KEYS:
+            assert got["rates"][name] == pytest.approx(expected[name], rel=1e-6)
+            assert 0.05 < expected[name] < 0.95
+        for name in SMALL_CROPS:
             assert got["legacy"][name] == pytest.approx(expected_legacy[name], rel=1e-6)
+        # A rank's own batches give other rates: a rank-local value would have failed the checks above.
+        assert any(abs(got["local"][k] - expected[k]) > 1e-4 for k in RATE_KEYS)
 
 
 # ---------------------------------------------------------------------------- efficiency and parameters

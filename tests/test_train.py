@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra.utils import instantiate
 
 from bev360.callbacks import RNGStateCheckpoint, bev_picture
 from bev360.record import SCHEMA_VERSION, read_record
@@ -145,6 +146,28 @@ def test_interrupted_run_resumes_to_the_same_weights(compose_fast, tmp_path: Pat
         for line in (tmp_path / runs / "resumed" / "csv" / "metrics.csv").read_text().splitlines()[1:]
     }
     assert min(steps) >= 2
+    # ... and all three ran in warn-only deterministic mode (deterministic=true), which CPU keeps exact
+    assert torch.are_deterministic_algorithms_enabled()
+    assert torch.is_deterministic_algorithms_warn_only_enabled()
+
+
+def test_deterministic_true_trains_in_warn_only_mode(compose_fast) -> None:
+    cfg = compose_fast(["debug=smoke", "deterministic=true", "test=false", "logger=none"])
+    before = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
+    try:
+        instantiate(cfg.trainer, logger=False, enable_progress_bar=False)
+        # Lightning maps deterministic=True to strict mode, where CUDA's grid_sample / interpolate backward raise
+        assert torch.are_deterministic_algorithms_enabled()
+        assert not torch.is_deterministic_algorithms_warn_only_enabled()
+        _, objects = train(cfg)
+        assert objects["trainer"].global_step == 2  # trained, validated
+        assert torch.are_deterministic_algorithms_enabled()
+        assert torch.is_deterministic_algorithms_warn_only_enabled()
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
 
 
 def header_index(run: Path, column: str) -> int:

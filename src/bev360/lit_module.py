@@ -14,7 +14,9 @@ from typing import Any
 import lightning as L
 import torch
 from torch import Tensor, nn
+from torchmetrics import MeanMetric
 
+from bev360.callbacks import apply_float32_matmul_precision, offset_rng_by_rank, relax_determinism
 from bev360.geometry import REFERENCE_RANGES_M, BEVGrid, DualFisheyeCamera
 from bev360.metrics import RangeIoU, count_parameters, eff_score
 from bev360.models.net import BEVNet
@@ -128,6 +130,35 @@ class BEVLitModule(L.LightningModule):
         self._val_steps_seen = 0
         self._pending_grads: dict[str, Tensor] | None = None
 
+    # ------------------------------------------------------------------ set-up
+    def setup(self, stage: str) -> None:
+        """Before each stage (and a resume's restore): warn-only determinism, loss means; fit: TF32, rank streams."""
+        # Trainer(deterministic=True) makes torch raise on ops without a deterministic kernel, which on CUDA
+        # includes grid_sample and bilinear interpolate backward: warn-only keeps every deterministic kernel.
+        relax_determinism()
+        for split in ("val", "test"):
+            self._loss_mean(split)  # before the strategy moves the module to its device
+        if stage != "fit":
+            return
+        config = self.run_config or {}
+        apply_float32_matmul_precision(config.get("float32_matmul_precision"))
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            # Weights are already built (identical on every rank); from here each rank draws its own flips and
+            # pillars. The checkpoint's per-rank states, restored after this hook, take over on a resume.
+            offset_rng_by_rank(trainer.global_rank)
+
+    def _loss_mean(self, stage: str) -> MeanMetric:
+        """The running frame-weighted mean of the ``stage`` ("val"/"test") loss, created on first use."""
+        # Lightning's own sync_dist mean divides the all-reduced batch count by the world size in integers, so
+        # ranks with unequal batch counts (the unpadded held-out split) would get a wrong mean; MeanMetric sums
+        # its states across processes. Built here, not in __init__, so checkpoints keep their keys (its states
+        # are not persistent anyway) and the parameter list stays.
+        name = f"_{stage}_loss_mean"
+        if name not in self._modules:
+            self.add_module(name, MeanMetric().to(self.device))
+        return self._modules[name]
+
     # ------------------------------------------------------------------ forward
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """(B, 3, H, W) in [0, 1] → dict(seg, center, offset, mask) on the BEV grid."""
@@ -181,9 +212,11 @@ class BEVLitModule(L.LightningModule):
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any] | None:
         """Loss and IoU statistics of one batch; every N-th step also the tensors of a BEV picture."""
         out, losses = self._shared_step(batch)
-        self.log(
-            "val/loss", losses["loss"], on_epoch=True, sync_dist=True, batch_size=batch["image"].shape[0]
-        )
+        bs = batch["image"].shape[0]
+        # A frame-weighted mean synced as sums (see _loss_mean), logged as a Metric: computed and reset per epoch.
+        mean = self._loss_mean("val")
+        mean.update(losses["loss"].detach().float(), weight=bs)
+        self.log("val/loss", mean, on_epoch=True, batch_size=bs)
         self.val_iou.update(out["seg"].float(), batch["bev_seg"])
         every = self.hparams.viz_every_n_val_steps
         due = every > 0 and not self.trainer.sanity_checking and self._val_steps_seen % every == 0
@@ -209,17 +242,20 @@ class BEVLitModule(L.LightningModule):
     def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """IoU statistics of one test batch."""
         out, losses = self._shared_step(batch)
-        self.log(
-            "test/loss", losses["loss"], on_epoch=True, sync_dist=True, batch_size=batch["image"].shape[0]
-        )
+        bs = batch["image"].shape[0]
+        # A frame-weighted mean synced as sums (see _loss_mean), logged as a Metric: computed and reset per epoch.
+        mean = self._loss_mean("test")
+        mean.update(losses["loss"].detach().float(), weight=bs)
+        self.log("test/loss", mean, on_epoch=True, batch_size=bs)
         self.test_iou.update(out["seg"].float(), batch["bev_seg"])
 
     def on_test_epoch_end(self) -> None:
         """Log the test IoUs, per-range precision and recall, efficiency score and parameter count."""
-        ious = self.test_iou.compute()
-        rates = self.test_iou.rates()
+        # One compute(): IoUs, precision and recall all from the states synced across processes.
+        values = self.test_iou.compute()
         self.test_iou.reset()
-        metrics = {f"test/{name}": float(ious[name]) for name in self.iou_names}
+        metrics = {f"test/{name}": float(values[name]) for name in self.iou_names}
+        rates = {k: v for k, v in values.items() if k.startswith(("precision_", "recall_"))}
         metrics.update({f"test/{name}": float(v) for name, v in rates.items()})
         metrics.update(self._efficiency("test", metrics))
         self.log_dict(metrics, sync_dist=False)

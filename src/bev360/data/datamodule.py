@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import lightning as pl
-from torch.utils.data import DataLoader
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+from torch.utils.data import DataLoader, Sampler
 
 from bev360.data import layout as L
 from bev360.data.dataset import Dur360BEVDataset, collate_bev
@@ -100,10 +101,12 @@ class Dur360BEVDataModule(pl.LightningDataModule):
     def _loader(self, dataset: Dur360BEVDataset | None, train: bool) -> DataLoader:
         if dataset is None:
             raise RuntimeError("call setup() before asking for a dataloader")
+        sampler = None if train else self._eval_sampler(dataset)
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
             shuffle=self.shuffle_train if train else False,
+            sampler=sampler,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,
@@ -111,16 +114,31 @@ class Dur360BEVDataModule(pl.LightningDataModule):
             drop_last=self.drop_last if train else False,
         )
 
+    def _eval_sampler(self, dataset: Dur360BEVDataset) -> Sampler | None:
+        """Under several processes, each held-out frame on exactly one rank; None (in order) otherwise.
+
+        Lightning would inject a DistributedSampler, which pads an uneven split by repeating frames, so the
+        dataset-level IoU would count them twice. Lightning keeps a sampler that already is a DistributedSampler;
+        this one gives the ranks ``rank::world_size`` with no repeats (ranks may differ by one batch, which the
+        summed metric states and the epoch-end syncs of validation and test allow).
+        """
+        trainer = self.trainer
+        if trainer is None or trainer.world_size <= 1:
+            return None
+        return UnrepeatedDistributedSampler(
+            dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False
+        )
+
     def train_dataloader(self) -> DataLoader:
         """Shuffled (by default) loader over ``train_indices``."""
         return self._loader(self.train_set, train=True)
 
     def val_dataloader(self) -> DataLoader:
-        """In-order loader over the held-out block (``test_indices``)."""
+        """In-order loader over the held-out block (``test_indices``); under DDP split across ranks unpadded."""
         return self._loader(self.val_set, train=False)
 
     def test_dataloader(self) -> DataLoader:
-        """Same as ``val_dataloader``: the reference has a single held-out block."""
+        """Same as ``val_dataloader`` (unpadded under DDP too): the reference has a single held-out block."""
         return self._loader(self.val_set, train=False)
 
     def predict_dataloader(self) -> DataLoader:
