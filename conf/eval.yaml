@@ -24,8 +24,8 @@ seed: 0
 ckpt_path: ???
 deterministic: false
 
-# One device (trainer=cpu or trainer=gpu): DistributedSampler would pad an uneven split by repeating frames
-# (platform_notes.md §5.4), so the benchmark number comes from a single process.
+# One device by default (trainer=cpu or trainer=gpu). Several processes give the same numbers: the evaluation loaders
+# hand each frame to one process (no padding by repeated frames) and the metric states are summed across them.
 
 # Used only for checkpoints that carry no config.
 grid:

@@ -46,11 +46,11 @@ grid:
   rows: 200
   cols: 200
   resolution: 0.5
-  # metres below the camera (down-positive), data_and_eval.md §3.3
+  # metres below the camera (down-positive), docs/reference.md#lifting-lattice
   heights: [-3.375, -2.125, -0.875, 0.375, 1.625, 2.875, 4.125, 5.375]
 
 camera:
   _target_: bev360.geometry.DualFisheyeCamera
-  # equidistant lenses of the Ricoh Theta S as the reference models them (data_and_eval.md §3.1)
+  # equidistant lenses of the Ricoh Theta S as the reference models them (docs/reference.md#camera-model)
   fov_deg: 203.0
   image_size: [640, 1280]

@@ -1,5 +1,5 @@
-# The paper's focal-loss γ grid as one Hydra multirun (platform_notes.md §2.4): 8 jobs, one run dir and one
-# metrics.json each, under logs/gamma_grid/multiruns/<date>_<time>/<job>/.
+# The paper's focal-loss γ grid as one Hydra multirun (docs/reference.md#grid-multirun): 8 jobs, one run dir
+# and one metrics.json each, under logs/gamma_grid/multiruns/<date>_<time>/<job>/.
 #   python -m bev360.train --config-dir sweeps --config-name gamma_grid sampler=coarse_fine backbone=efficientnet_b0
 # Extra comma lists on the command line multiply the grid (e.g. `seed=0,1` → 16 jobs); `make sweep-grid`.
 defaults:

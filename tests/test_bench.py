@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from hydra.errors import ConfigCompositionException
 
 from bev360.bench import bench, format_table, run_bench

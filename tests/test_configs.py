@@ -234,7 +234,13 @@ def test_the_product_has_every_combination() -> None:
 def test_every_option_builds_inside_every_experiment(
     experiment: str | None, sampler: str, backbone: str, neck: str, loss: str, compat: str
 ) -> None:
-    overrides = [f"sampler={sampler}", f"backbone={backbone}", f"neck={neck}", f"loss={loss}", f"compat={compat}"]
+    overrides = [
+        f"sampler={sampler}",
+        f"backbone={backbone}",
+        f"neck={neck}",
+        f"loss={loss}",
+        f"compat={compat}",
+    ]
     cfg = compose_config("train", [*_experiment(experiment), *overrides, *PATHS])
     resolved_config(cfg)  # every interpolation outside `hydra` resolves
     torch.manual_seed(0)

@@ -15,6 +15,7 @@ COMMANDS = {
     "data": "synth",
     "report": "--out",
     "sweep": "hparams_search",
+    "gpu_check": "--budget-s",
 }
 
 

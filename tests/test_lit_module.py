@@ -153,14 +153,16 @@ def test_paper_gradients_persist_across_steps(tmp_path: Path) -> None:
         if compat == "clean":
             torch.testing.assert_close(after_3, g)  # zeroed before each step
         else:
-            torch.testing.assert_close(after_3, 3 * g)  # never zeroed: g + g + g (model_and_training.md §9.1)
+            # Never zeroed: g + g + g (docs/reference.md#quirk-gradients-never-zeroed).
+            torch.testing.assert_close(after_3, 3 * g)
 
 
 def test_paper_accumulation_sums_instead_of_averaging(tmp_path: Path) -> None:
     for compat in ("clean", "paper"):
         g = _final_grad(tmp_path, compat, max_steps=1, accumulate=1)
         accumulated = _final_grad(tmp_path, compat, max_steps=1, accumulate=2)
-        # clean: the mean of two equal micro-batch gradients; paper: their sum (§9.1.2)
+        # clean: the mean of two equal micro-batch gradients; paper: their sum
+        # (docs/reference.md#quirk-accumulated-loss-not-divided)
         torch.testing.assert_close(accumulated, g if compat == "clean" else 2 * g)
 
 

@@ -148,7 +148,9 @@ def run_study(tmp_path, *overrides, module="sweeper_task", env=None, study="s", 
 
 
 def load(tmp_path, study="s", storage=None):
-    return optuna.load_study(study_name=study, storage=open_storage(storage or f"sqlite:///{tmp_path}/study.db"))
+    return optuna.load_study(
+        study_name=study, storage=open_storage(storage or f"sqlite:///{tmp_path}/study.db")
+    )
 
 
 def finished(study):

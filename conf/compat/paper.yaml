@@ -1,11 +1,16 @@
 # @package _global_
-# Reproduces the reference's quirks that move its published numbers (model_and_training.md §9).
+# Reproduces the reference's quirks that move its published numbers (docs/reference.md#reference-quirks).
 # Each part reads `compat.name`:
-#   BEVLitModule  never zeroes gradients (clipped grads persist and accumulate, §9.1.1), does not divide the
-#                 accumulated loss by accumulate_grad_batches (§9.1.2), OneCycle total = steps + 100 (§5),
-#                 RangeIoU counts the last batch twice (§8)
-#   BEVLoss       coarse/fine losses over every cell, not only the sampled ones (§9.3.1)
-#   samplers      raw-metre coordinate embedding (§9.3.2), the dense model's flips (§9.2.1)
-#   Backbone      no ImageNet normalisation (EfficientNet: x − 0.5, ResNet: dataset statistics) (§9.3.3)
+#   BEVLitModule  never zeroes gradients (clipped grads persist and accumulate,
+#                 #quirk-gradients-never-zeroed), does not divide the accumulated loss by
+#                 accumulate_grad_batches (#quirk-accumulated-loss-not-divided), OneCycle total = steps + 100
+#                 (#quirk-onecycle-extra-steps), RangeIoU counts the last batch twice
+#                 (#quirk-last-batch-counted-twice)
+#   BEVLoss       coarse/fine losses over every cell, not only the sampled ones
+#                 (#quirk-unmasked-coarse-fine-loss)
+#   samplers      raw-metre coordinate embedding (#quirk-raw-metre-embedding), the dense model's flips
+#                 (#quirk-flips-active-at-eval)
+#   Backbone      no ImageNet normalisation (EfficientNet: x − 0.5, ResNet: dataset statistics)
+#                 (#quirk-no-imagenet-normalisation)
 compat:
   name: paper

@@ -1,7 +1,7 @@
 # @package _global_
-# The reference's released coarse/fine run (model_and_training.md §5): EfficientNet-B4, AGP neck, focal γ = 2,
-# the same optimisation as paper_dense_rn101. Add `compat=paper` for the reference's quirks and
-# `model.backbone.pretrained=PATH` for ImageNet weights.
+# The reference's released coarse/fine run (docs/reference.md#training-hyper-parameters): EfficientNet-B4, AGP
+# neck, focal γ = 2, the same optimisation as paper_dense_rn101. Add `compat=paper` for the reference's quirks
+# and `model.backbone.pretrained=PATH` for ImageNet weights.
 defaults:
   - override /data: dur360bev
   - override /backbone: efficientnet_b4

@@ -1,8 +1,8 @@
 # @package _global_
-# The reference's released dense run (model_and_training.md §5): ResNet-101, focal γ = 1, AdamW 5e-5,
-# OneCycle (5 % linear warm-up from lr/25, final lr/25/1e4, total = max_steps + 100), 4,000 optimizer steps of
-# 6 × 5 accumulated frames, clip 5, full 640×1280. Add `compat=paper` for the reference's quirks and
-# `model.backbone.pretrained=PATH` for ImageNet weights.
+# The reference's released dense run (docs/reference.md#training-hyper-parameters): ResNet-101, focal γ = 1,
+# AdamW 5e-5, OneCycle (5 % linear warm-up from lr/25, final lr/25/1e4, total = max_steps + 100), 4,000
+# optimizer steps of 6 × 5 accumulated frames, clip 5, full 640×1280. Add `compat=paper` for the reference's
+# quirks and `model.backbone.pretrained=PATH` for ImageNet weights.
 defaults:
   - override /data: dur360bev
   - override /backbone: resnet101

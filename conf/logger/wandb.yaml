@@ -1,5 +1,6 @@
-# Offline unless WANDB_MODE says otherwise (an explicit `mode` beats the environment, platform_notes.md §4.1);
-# sync later with `wandb sync <output_dir>/wandb/offline-run-*`.
+# Offline unless WANDB_MODE says otherwise (an explicit `mode` beats the environment,
+# docs/reference.md#weights-and-biases-offline-by-default); sync later with
+# `wandb sync <output_dir>/wandb/offline-run-*`.
 wandb:
   _target_: lightning.pytorch.loggers.wandb.WandbLogger
   save_dir: ${paths.output_dir}

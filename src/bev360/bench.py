@@ -84,7 +84,8 @@ def run_bench(
         "params": total,
         "params_m": total / 1e6,
         "params_parts": parts,
-        # The reference's printed counts include the 3 learned loss weights (model_and_training.md §6).
+        # The reference's printed counts include the 3 learned loss weights
+        # (docs/reference.md#parameter-counts).
         "params_paper_counted": total + loss_params,
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),

@@ -107,10 +107,6 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     loggers = instantiate_loggers(cfg.get("logger"))
     callbacks = instantiate_callbacks(cfg.get("callbacks"))
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
-    if trainer.world_size > 1:
-        log.warning(
-            "evaluating on several processes: DistributedSampler may repeat frames of an uneven split"
-        )
     trainer.test(model, datamodule=datamodule)
     test = float_metrics(trainer.callback_metrics)
 

@@ -1,7 +1,8 @@
 """BEVLitModule: trains and evaluates a BEVNet with BEVLoss and RangeIoU under Lightning.
 
-Facts: model_and_training.md §5 (optimisation), §9.1 (the reference never zeroes gradients and does not divide
-accumulated losses), platform_notes.md §1.5 (optimizer/scheduler partials) and §5 (range IoU wiring).
+Facts: docs/reference.md (#training-hyper-parameters: optimisation; #quirk-gradients-never-zeroed and
+#quirk-accumulated-loss-not-divided: the reference never zeroes gradients and does not divide accumulated
+losses; #optimizer-and-scheduler-partials; #range-iou-wiring).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ COMPAT_MODES = ("clean", "paper")
 #: Config key whose checkpoint entry holds the resolved run config (a plain dict).
 CONFIG_KEY = "bev360_config"
 _PERSISTENT_GRADS_KEY = "bev360_persistent_grads"
-#: The reference adds these steps to the OneCycle length (total 4,100 for 4,000 iterations, §5).
+#: The reference adds these steps to the OneCycle length (total 4,100 for 4,000 iterations,
+#: docs/reference.md#quirk-onecycle-extra-steps).
 PAPER_SCHEDULER_EXTRA_STEPS = 100
 
 
@@ -123,7 +125,8 @@ class BEVLitModule(L.LightningModule):
         self.iou_names = self.val_iou.names
         # Persistent, so bests survive a resume; -1 means "no validation epoch yet".
         self.register_buffer("val_best", torch.full((len(ranges),), -1.0))
-        # The deployed network only: the loss's learned weights are not part of the model (platform_notes §5.5).
+        # The deployed network only: the loss's learned weights are not part of the model
+        # (docs/reference.md#efficiency-score).
         self.params_m = count_parameters(self.net) / 1e6
         #: Resolved run config (plain dict) stored in every checkpoint; set by bev360.train.
         self.run_config: dict | None = None
@@ -197,14 +200,16 @@ class BEVLitModule(L.LightningModule):
         loss = losses["loss"]
         accumulate = self.trainer.accumulate_grad_batches if self._trainer is not None else 1
         if self.compat == "paper" and accumulate > 1:
-            # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients (§9.1.2).
+            # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients
+            # (docs/reference.md#quirk-accumulated-loss-not-divided).
             loss = loss * accumulate
         return loss
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer: torch.optim.Optimizer) -> None:
         """Zero gradients before each accumulation window, except under compat "paper"."""
         if self.compat == "paper":
-            # The reference never zeroes: clipped gradients persist and add up across steps (§9.1.1).
+            # The reference never zeroes: clipped gradients persist and add up across steps
+            # (docs/reference.md#quirk-gradients-never-zeroed).
             return
         super().optimizer_zero_grad(epoch, batch_idx, optimizer)
 
@@ -270,7 +275,8 @@ class BEVLitModule(L.LightningModule):
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self) -> Any:
         """Complete the optimizer partial (network + loss weights) and the scheduler partial."""
-        # trainer.model, not self: wrapped (FSDP/DDP) parameters are the ones to optimise (platform_notes §1.5).
+        # trainer.model, not self: wrapped (FSDP/DDP) parameters are the ones to optimise
+        # (docs/reference.md#optimizer-and-scheduler-partials).
         params = [p for p in self.trainer.model.parameters() if p.requires_grad]
         optimizer = self._optimizer_factory(params=params)
         if self._scheduler_factory is None:

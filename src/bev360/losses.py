@@ -1,6 +1,6 @@
 """BEV training losses: focal/BCE segmentation, balanced-MSE centerness, masked-L1 offsets, and their weighting.
 
-Facts: docs/reference/model_and_training.md §4 (terms and weighting) and §4.5 (coarse/fine masking).
+Facts: docs/reference.md#losses (terms and weighting) and #coarse-fine-loss-masking (coarse/fine masking).
 Every term is computed in float32, so the losses behave the same under mixed precision.
 """
 
@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-#: Denominator guard of the reference's masked means (model_and_training.md §4.2, §4.3).
+#: Denominator guard of the reference's masked means (docs/reference.md#centerness-loss, #offset-loss).
 MASKED_MEAN_EPS = 1e-6
 #: Compatibility modes shared with the rest of the platform (``compat.name`` in the config).
 COMPAT_MODES = ("clean", "paper")
@@ -157,22 +157,24 @@ def _bce_seg(
 #: "bce" additionally honours ``pos_weight`` and ignores γ and α.
 SEG_LOSSES: dict[str, Callable[..., Tensor]] = {"focal": _focal_seg, "bce": _bce_seg}
 
-#: Batch entries the loss reads, with their expected shapes (data_and_eval.md §4, model_and_training.md §1.5).
+#: Batch entries the loss reads, with their expected shapes (docs/reference.md#target-rasterisation).
 _BATCH_KEYS = {"bev_seg": "(B, 1, R, C)", "center": "(B, 1, R, C)", "offset": "(B, 2, R, C)"}
 _OUTPUT_KEYS = {"seg": "bev_seg", "center": "center", "offset": "offset"}
 
 
 class BEVLoss(nn.Module):
-    """Segmentation + centerness + offset loss with learned uncertainty weights (model_and_training.md §4.4).
+    """Segmentation + centerness + offset loss with learned uncertainty weights
+    (docs/reference.md#loss-weighting).
 
     With ``learned_weights=True``:
     ``L = seg_scale·e^(−w_s)·SEG + ½w_s + ½e^(−w_c)·L_ctr + ½w_c + ½e^(−w_o)·L_off + ½w_o``, with the scalar
     parameters ``w_s, w_c, w_o`` initialised to 0 (they belong in the optimiser). With ``learned_weights=False``
     the weights are fixed: ``L = seg_scale·SEG + L_ctr + L_off`` and the module has no parameters.
 
-    ``compat="clean"`` restricts every term to the cells where ``outputs["mask"]`` is True (coarse/fine training
-    predicts only sampled pillars); ``compat="paper"`` ignores that mask, as the reference did on its densified
-    outputs (§4.5). An explicit ``mask`` argument to ``forward`` (e.g. a visibility mask) applies in both modes.
+    ``compat="clean"`` restricts every term to the cells where ``outputs["mask"]`` is True (coarse/fine
+    training predicts only sampled pillars); ``compat="paper"`` ignores that mask, as the reference did on its
+    densified outputs (#quirk-unmasked-coarse-fine-loss). An explicit ``mask`` argument to ``forward`` (e.g. a
+    visibility mask) applies in both modes.
     """
 
     def __init__(

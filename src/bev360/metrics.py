@@ -1,7 +1,7 @@
 """Range-cropped BEV IoU, the efficiency score and parameter counting.
 
-Facts: docs/reference/data_and_eval.md §5 (binarisation, crops, dataset-level aggregation, the double-counted
-last batch) and model_and_training.md §6.3 (efficiency score).
+Facts: docs/reference.md#evaluation-protocol (binarisation, crops, dataset-level aggregation, the
+double-counted last batch) and #efficiency-score.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ class RangeIoU(Metric):
     reset: ΣI / (eps + ΣU), and 0 when nothing was predicted or labelled in a crop (ΣU = 0); alongside them
     ``precision_<range>`` and ``recall_<range>`` (see ``rates()``), so that under DDP all of them come from the
     states torchmetrics has summed over processes. ``eps=1e-4`` reproduces the reference's denominator.
-    ``double_count_last=True`` reproduces the reference bug of adding the final batch's I/U a second time (§5.7);
+    ``double_count_last=True`` reproduces the reference bug of adding the final batch's I/U a second time
+    (docs/reference.md#quirk-last-batch-counted-twice);
     under DDP each process's last batch is then counted twice.
     """
 

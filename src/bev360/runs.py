@@ -1,7 +1,8 @@
 """One run's bookkeeping: config location, seeding, instantiation of callbacks and loggers, the run summary
 (metrics.json and the final table), checkpoint lookup, and the task wrapper around train/eval.
 
-Patterns: platform_notes.md §1.3–§1.4 (task wrapper, dict-keyed instantiators, rank-zero logging).
+Patterns: docs/reference.md#task-wrapper-and-instantiators (task wrapper, dict-keyed instantiators, rank-zero
+logging).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def task_wrapper(task: F) -> F:
     """Run a task; on failure log the traceback to the run log and re-raise; always close an open W&B run.
 
     Closing the W&B run matters in multiruns and Optuna loops: otherwise the next WandbLogger silently reuses
-    the open run (platform_notes.md §1.4).
+    the open run (docs/reference.md#task-wrapper-and-instantiators).
     """
 
     @functools.wraps(task)

@@ -7,8 +7,8 @@ Colours
   cyan, any other class grey (``CLASS_COLOURS``); a box without a class is drawn in the Car colour.
 * ``bev_overlay``: true positives green, false positives red, false negatives blue, on a dark background
   (``TP_COLOUR``, ``FP_COLOUR``, ``FN_COLOUR``, ``BEV_BACKGROUND``); the ego cell is marked white.
-* BEV orientation everywhere: row 0 = 49.75 m ahead, column 0 = 49.75 m to the left (data_and_eval.md §4.1),
-  so "up" in a BEV picture is forward.
+* BEV orientation everywhere: row 0 = 49.75 m ahead, column 0 = 49.75 m to the left
+  (docs/reference.md#bev-grid), so "up" in a BEV picture is forward.
 """
 
 from __future__ import annotations

@@ -28,7 +28,8 @@ def test_split_lengths_and_indices(root):
 
 
 def test_len_counts_items_not_timestamp_lines(root):
-    # Reference bug §6.9: len() was the line count of image/timestamps.txt.
+    # Reference bug (docs/reference.md#quirk-length-counts-timestamp-lines): len() was the line count of
+    # image/timestamps.txt.
     lay = L.Layout(root)
     for modality in ("image", "labels", "oxts"):
         L.write_timestamps(lay.timestamps_path(modality), [str(k) for k in range(50)])

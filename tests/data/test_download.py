@@ -138,7 +138,8 @@ def test_merge_offsets_indices_and_appends_timestamps(tmp_path):
     # Offset indices point at the same frames as in the extended release.
     assert stems[5] == "1000000000"
     ts = L.Layout(out).timestamps_path("image").read_text()
-    assert ts.count("\n") == 9 and "\\n" not in ts  # real newlines (reference bug §6.11)
+    # Real newlines (reference bug: docs/reference.md#quirk-merge-writes-literal-newline).
+    assert ts.count("\n") == 9 and "\\n" not in ts
     assert (
         L.read_timestamps(L.Layout(out).timestamps_path("labels"))[5]
         == L.read_timestamps(L.Layout(extended).timestamps_path("labels"))[0]

@@ -175,7 +175,8 @@ def test_lidar_sweep_hits_the_scene():
     assert (pts[~hit, :3] == 0).all() and (pts[~hit, 3] == 0).all()
     rings = pts[:, 6].reshape(128, 2048)
     assert (rings == np.arange(128)[:, None]).all()  # row-major: ring by ring
-    # Staggered order: destaggering by pixel_shift_by_row (§2.4) aligns the beams' azimuths.
+    # Staggered order: destaggering by pixel_shift_by_row (docs/reference.md#lidar-images) aligns the beams'
+    # azimuths.
     shifts = np.asarray(L.default_os1_metadata()["data_format"]["pixel_shift_by_row"])
     rays = S.lidar_rays(L.default_os1_metadata()).reshape(128, 2048, 3)
     v = np.arange(2048)

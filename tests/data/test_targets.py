@@ -5,7 +5,7 @@ from bev360.data.layout import LabelObject
 from bev360.data.targets import CENTER_SIGMA_PX, rasterize, rasterize_labels
 from bev360.geometry.grid import BEVGrid
 
-CAR = [10.0, -5.0, -0.5, 4.5, 1.8, 1.5]  # worked example, data_and_eval.md §4.5
+CAR = [10.0, -5.0, -0.5, 4.5, 1.8, 1.5]  # docs/reference.md#rasterisation-worked-example
 
 
 def _extent(mask):
@@ -144,7 +144,7 @@ def test_exact_mode_uses_continuous_centre_and_true_area():
 
 
 def test_legacy_area_and_centroid_bias_against_exact():
-    # data_and_eval.md §4.1: legacy ≈ 1.39× the exact area, centroid ≈ 0.5 px toward lower indices.
+    # docs/reference.md#footprint-bias: legacy ≈ 1.39× the exact area, centroid ≈ 0.5 px toward lower indices.
     rng = np.random.default_rng(0)
     grid = BEVGrid()
     boxes = _random_cars(rng, 150)

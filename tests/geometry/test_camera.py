@@ -7,7 +7,7 @@ import torch
 
 from bev360.geometry import DualFisheyeCamera
 
-# data_and_eval.md §3.2 worked examples: LiDAR point (x fwd, y left, z up) → pixel (p_x, p_y).
+# docs/reference.md#projection-worked-examples: LiDAR point (x fwd, y left, z up) → pixel (p_x, p_y).
 # (f, s, d) = (x, −y, −z); height d = 4.125 m below the camera.
 WORKED = [
     ((49.75, -0.25, -4.125), (0.5014, 0.0467), (960.4, 334.4)),

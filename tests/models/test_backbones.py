@@ -25,7 +25,8 @@ def test_feature_shapes_and_channels(name: str) -> None:
 
 
 def test_parameter_counts_match_reference_truncation() -> None:
-    # model_and_training.md §6.1 and §6.2: ResNet-101 stem..layer3 and EfficientNet-b4 stem + blocks 0–21.
+    # docs/reference.md#dense-parameter-counts and #coarse-fine-parameter-counts: ResNet-101 stem..layer3 and
+    # EfficientNet-b4 stem + blocks 0–21.
     count = {n: sum(p.numel() for p in Backbone(n).parameters()) for n in ("resnet101", "efficientnet_b4")}
     assert count["resnet101"] == 27_535_424
     assert count["efficientnet_b4"] == 3_635_984

@@ -42,7 +42,8 @@ def randomize_bn(module: torch.nn.Module, seed: int = 0) -> None:
                 m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=g))
 
 
-# ---------------------------------------------------------------------- dense reference (§3.10)
+# ---------------------------------------------------------------------- dense reference
+# (docs/reference.md#dense-emulation-of-sparse-ops)
 def _bn(x, m, bn, training):
     if training:
         n = m.sum() if m is not None else x.numel() / x.shape[1]
@@ -172,7 +173,8 @@ def test_gradients_reach_features_and_all_parts_in_training():
 
 def test_parameter_count_matches_reference_minus_dead_branch():
     s = CoarseFineSampler(128, BEVGrid(), CAMERA)
-    dead = 41_728  # never-used 1×1+BN downsample branches of layer_2 / layer_3, left out (§6.2, §9.3.5)
+    dead = 41_728  # never-used 1×1+BN downsample branches of layer_2 / layer_3, left out
+    # (docs/reference.md#coarse-fine-parameter-counts, #quirk-dead-downsample-branch)
     want = {"embedding": 111_232, "height_mlp": 180_736, "unet": 3_617_792 - dead, "heads": 442_884}
     assert s.param_breakdown() == want
     assert sum(p.numel() for p in s.parameters()) == sum(want.values())
@@ -244,7 +246,8 @@ def test_paper_embedding_uses_raw_metres_z_down_and_aliases():
     torch.testing.assert_close(
         s.embedding.encode(s.embed_coords), fourier_reference(s.embed_coords), atol=1e-9, rtol=0
     )
-    # Reference grid (0.5 m cells): x gives 2 distinct codes, z gives 4 (§9.3.2).
+    # Reference grid (0.5 m cells): x gives 2 distinct codes, z gives 4
+    # (docs/reference.md#quirk-raw-metre-embedding).
     big = CoarseFineSampler(128, BEVGrid(), CAMERA, compat="paper", embed=True)
     enc = big.embedding.encode(big.embed_coords[:, :, :1]).round(decimals=5)
     assert len(torch.unique(enc[..., :16].reshape(-1, 16), dim=0)) == 2
@@ -506,7 +509,9 @@ def test_fine_selection_truncates_by_score_in_clean_mode():
 def _paper_fine_reference(
     score: torch.Tensor, n_anchor: int, n_fine: int, k: int
 ) -> list[tuple[list[int], int]]:
-    """Slow reference rule (§3.6): per sample, in lattice order, top anchors, 9×9 box conv, first n_fine in raster order."""
+    """Slow reference rule (docs/reference.md#fine-sampling): per sample, in lattice order, top anchors, 9×9
+    box conv, first n_fine in raster order.
+    """
     b, _, rows, cols = score.shape
     out = []
     for i in range(b):

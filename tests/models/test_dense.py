@@ -15,8 +15,8 @@ SMALL = BEVGrid(rows=40, cols=40, resolution=2.5)
 
 
 def test_sampling_grid_matches_worked_example() -> None:
-    # model_and_training.md §1.3(6): the pillar 10 m ahead lands on feature column ≈ 120 of the 80 × 160
-    # stride-8 map, rows 32.3 (highest point) to 50.4 (lowest).
+    # docs/reference.md#projection-worked-examples: the pillar 10 m ahead lands on feature column ≈ 120 of the
+    # 80 × 160 stride-8 map, rows 32.3 (highest point) to 50.4 (lowest).
     grid = BEVGrid()
     sampler = DenseSampler(8, grid, DualFisheyeCamera())
     table = sampler.sampling_grid.view(grid.num_heights, grid.rows, grid.cols, 2)
@@ -32,7 +32,7 @@ def test_sampling_grid_matches_worked_example() -> None:
 
 
 def test_sampling_grid_stays_inside_image_for_reference_lattice() -> None:
-    # §1.3(6): |x| ≤ 0.942 and y in [−0.843, 0.860], so zeros padding never bites.
+    # docs/reference.md#projection: |x| ≤ 0.942 and y in [−0.843, 0.860], so zeros padding never bites.
     table = DenseSampler(8, BEVGrid(), DualFisheyeCamera()).sampling_grid
     assert table[..., 0].abs().max() < 0.943
     assert -0.844 < table[..., 1].min() and table[..., 1].max() < 0.861
@@ -90,7 +90,8 @@ def test_forward_shapes_and_value_ranges(grid: BEVGrid) -> None:
 
 
 def test_reference_sampler_parameter_count_without_feat_head() -> None:
-    # §6.1: compressor 1,179,648 + decoder 3,223,936 + seg/offset/centre heads 442,884.
+    # docs/reference.md#dense-parameter-counts: compressor 1,179,648 + decoder 3,223,936 + seg/offset/centre
+    # heads 442,884.
     sampler = DenseSampler(128, BEVGrid(rows=8, cols=8, resolution=12.5), DualFisheyeCamera())
     assert sum(p.numel() for p in sampler.compressor.parameters()) == 1_179_648
     assert sum(p.numel() for p in sampler.decoder.parameters()) == 3_223_936

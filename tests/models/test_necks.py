@@ -20,7 +20,8 @@ def test_output_shape_for_any_widths(cls, in_channels) -> None:
 
 
 def test_reference_parameter_counts() -> None:
-    # model_and_training.md §6.1 (9,437,184 + 65,664) and §6.2 (412,800).
+    # docs/reference.md#dense-parameter-counts (9,437,184 + 65,664) and #coarse-fine-parameter-counts
+    # (412,800).
     assert sum(p.numel() for p in UpsampleConcatNeck((512, 1024)).parameters()) == 9_502_848
     assert sum(p.numel() for p in AGPNeck((56, 160)).parameters()) == 412_800
 

@@ -49,7 +49,7 @@ def test_paper_parameter_count_within_one_percent() -> None:
     parts = net.param_breakdown()
     total = sum(p.numel() for p in net.parameters())
     assert sum(parts.values()) == total
-    # §6.1 per part; the reference's dead `feat` head is left out.
+    # docs/reference.md#dense-parameter-counts per part; the reference's dead `feat` head is left out.
     assert parts == {"backbone": 27_535_424, "neck": 9_502_848, "sampler": 4_846_468}
     from bev360.losses import BEVLoss
 

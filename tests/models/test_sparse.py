@@ -1,4 +1,6 @@
-"""Sparse ops against their dense emulation (model_and_training.md §3.10) on random masks."""
+"""Sparse ops against their dense emulation (docs/reference.md#dense-emulation-of-sparse-ops) on random
+masks.
+"""
 
 from __future__ import annotations
 
@@ -36,7 +38,8 @@ def random_map(
     return x, x.dense()
 
 
-# ---------------------------------------------------------------------- dense emulations (§3.10)
+# ---------------------------------------------------------------------- dense emulations
+# (docs/reference.md#dense-emulation-of-sparse-ops)
 def emulate_subm(x: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor, bias=None) -> torch.Tensor:
     k = weight.shape[-1]
     return F.conv2d(x * mask, weight, bias, padding=k // 2) * mask

@@ -1,7 +1,8 @@
 """Lightning datamodule over a Dur360BEV root: the split pickle's train / held-out blocks and their loaders.
 
-The reference calls its only held-out block ``test_indices`` and evaluates on it (data_and_eval.md §1.7, §5.1);
-here it is the ``val`` split, served by both ``val_dataloader`` and ``test_dataloader``.
+The reference calls its only held-out block ``test_indices`` and evaluates on it
+(docs/reference.md#split-pickle-and-sensor-metadata, #evaluation-run); here it is the ``val`` split, served by
+both ``val_dataloader`` and ``test_dataloader``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The Dur360BEV dataset: upright dual-fisheye image + BEV targets per frame, camera-only by default.
 
-Facts: data_and_eval.md §1 (layout, split pickle), §2 (loader behaviour and its quirks). Differences from the
-reference, on purpose: ``len`` is the number of split items, not timestamp lines (§6.9); empty frames give
-``boxes`` of shape (0, 7), not (0, 9) (§6.7); LiDAR and oxts are read only when asked (§6.12).
+Facts: docs/reference.md (#dataset-layout: layout, split pickle; #reference-loader: loader behaviour and its
+quirks). Differences from the reference, on purpose: ``len`` is the number of split items, not timestamp lines
+(#quirk-length-counts-timestamp-lines); empty frames give ``boxes`` of shape (0, 7), not (0, 9)
+(#quirk-empty-frame-box-shape); LiDAR and oxts are read only when asked (#quirk-lidar-loaded-every-sample).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from bev360.data.targets import CLASS_GROUPS, MODES, class_boxes, rasterize_labe
 from bev360.geometry.grid import BEVGrid
 
 SPLITS = ("train", "val", "all")
-#: The reference calls the held-out block ``test_indices``; it is the validation set (§1.7).
+#: The reference calls the held-out block ``test_indices``; it is the validation set
+#: (docs/reference.md#split-pickle-and-sensor-metadata).
 _SPLIT_KEY = {"train": "train_indices", "val": "test_indices"}
 
 
@@ -50,7 +52,7 @@ class Dur360BEVDataset(Dataset):
     ``bev_seg`` (len(classes), R, C), ``center`` (1, R, C), ``offset`` (2, R, C) float32; ``boxes`` float32
     (N, 7) vehicle boxes; ``stem`` str; ``index`` int (position in the sorted stem list, the split-pickle
     index); ``points`` float32 (N, 9) if ``load_lidar``; ``oxts`` float64 (6,) if ``load_oxts`` (float64 keeps
-    GPS precision, §6.14).
+    GPS precision, docs/reference.md#quirk-gps-stored-as-float32).
 
     ``cache=True`` keeps every item after its first load (the resized image as uint8, the targets as rasterised)
     and serves later epochs from memory: for small sets (the synthetic default needs about 1 MB per frame at

@@ -1,9 +1,10 @@
 """Fetch the Dur360BEV release from Hugging Face, verify, join and safely extract it, and merge releases.
 
-Facts: data_and_eval.md §1.1 (the release is the gated dataset ``TomEeee/Dur360BEV`` shipped as split
-``Dur360BEV_dataset.tar*`` parts, pigz = gzip compressed), §1.7 (complete = initial + extended with the
-extended indices offset by max initial index + 1), §6.10 (the reference script always downloads
-``TomEeee/Dur360BEV`` whatever version is asked) and §6.11 (its merge writes a literal ``\\n``; fixed here).
+Facts: docs/reference.md#releases-and-download (the release is the gated dataset ``TomEeee/Dur360BEV``
+shipped as split ``Dur360BEV_dataset.tar*`` parts, pigz = gzip compressed; complete = initial + extended with
+the extended indices offset by max initial index + 1), #quirk-download-ignores-version (the reference script
+always downloads ``TomEeee/Dur360BEV`` whatever version is asked) and #quirk-merge-writes-literal-newline (its
+merge writes a literal ``\\n``; fixed here).
 
 Version → repository: ``initial`` → ``repo_id`` (default ``TomEeee/Dur360BEV``); ``extended`` →
 ``extended_repo_id`` (default ``EXTENDED_REPO_ID``, a guess **[unverified]**: pass the real id if it differs);
@@ -267,7 +268,8 @@ def merge_datasets(
                 if path.is_file():
                     _copy_or_move(path, out.frame_path(modality, s), move)
     for modality, lines in timestamps.items():
-        L.write_timestamps(out.timestamps_path(modality), lines)  # real newlines (reference bug §6.11)
+        # Real newlines (reference bug: docs/reference.md#quirk-merge-writes-literal-newline).
+        L.write_timestamps(out.timestamps_path(modality), lines)
     for modality in ("labels", "ouster_points", "oxts"):
         fmt = src_i.dataformat_path(modality)
         if fmt.is_file() and not same_as_initial:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: The official tree (data_and_eval.md §1.1), shown in every layout error so the fix is obvious.
+#: The official tree (docs/reference.md#directory-tree), shown in every layout error so the fix is obvious.
 EXPECTED_TREE = """\
 <root>/
   image/          data/NNNNNNNNNN.png, timestamps.txt

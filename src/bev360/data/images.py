@@ -1,8 +1,8 @@
 """Re-arrangement of the raw dual-fisheye frame into the upright frame the camera model expects.
 
-Fact (data_and_eval.md §2.3): the raw 640 × 1280 frame holds two 640 × 640 squares; rotating the left square
-90° clockwise and the right square 90° counter-clockwise makes both circles upright, with the right half the
-front lens and the left half the rear lens (§6.2: forget this and the geometry breaks).
+Fact (docs/reference.md#image-re-arrangement): the raw 640 × 1280 frame holds two 640 × 640 squares; rotating
+the left square 90° clockwise and the right square 90° counter-clockwise makes both circles upright, with the
+right half the front lens and the left half the rear lens (forget this and the geometry breaks).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Every path and file format of the on-disk Dur360BEV layout: readers, writers and the layout check.
 
-Facts: docs/reference/data_and_eval.md §1 (tree, naming, file formats, split pickle) and §2.3 (image
+Facts: docs/reference.md#dataset-layout (tree, naming, file formats, split pickle) and #image-files (image
 reading). This is the only module that knows a file name or a byte layout; everything else asks it.
 """
 
@@ -64,15 +64,17 @@ __all__ = [
 VERSIONS = ("initial", "extended", "complete")
 STEM_DIGITS = 10
 MODALITIES = ("image", "labels", "ouster_points", "oxts")
-#: File extension of each modality's frames (§1.2).
+#: File extension of each modality's frames (docs/reference.md#file-naming-and-indexing).
 EXTENSIONS = {"image": ".png", "labels": ".txt", "ouster_points": ".bin", "oxts": ".txt"}
-#: Classes the reference loader keeps (§1.4); anything else in a label file is ignored downstream.
+#: Classes the reference loader keeps (docs/reference.md#label-files); anything else in a label file is
+#: ignored downstream.
 LABEL_CLASSES = ("Car", "Bus", "Truck", "Pedestrian")
-#: The benchmark's single "Car" class is the union of these (§4.1).
+#: The benchmark's single "Car" class is the union of these (docs/reference.md#label-files).
 VEHICLE_CLASSES = ("Car", "Bus", "Truck")
-#: Columns of a LiDAR .bin record, all stored as float32; range is in millimetres (§1.5).
+#: Columns of a LiDAR .bin record, all stored as float32; range is in millimetres
+#: (docs/reference.md#lidar-files).
 LIDAR_FIELDS = ("x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range")
-#: Values on the first line of an oxts file; angles in radians (§1.6).
+#: Values on the first line of an oxts file; angles in radians (docs/reference.md#oxts-files).
 OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw")
 
 _PREFIXES = {"initial": "0000", "extended": "1000", "complete": None}
@@ -159,7 +161,7 @@ class Layout:
     def dataformat_path(self, modality: str) -> Path:
         """``root/<modality>/dataformat.txt`` (the image folder has none)."""
         if modality == "image":
-            raise ValueError("the image folder has no dataformat.txt (data_and_eval.md §1.1)")
+            raise ValueError("the image folder has no dataformat.txt (docs/reference.md#directory-tree)")
         return self.modality_dir(modality) / "dataformat.txt"
 
     def metadata_dir(self) -> Path:
@@ -179,7 +181,9 @@ class Layout:
         return self.root / "md5sums.txt"
 
     def list_stems(self, version: str = "initial") -> list[str]:
-        """Sorted stems of a release, by the reference rule (§1.2): ``image/data/*.png``, 14-char names."""
+        """Sorted stems of a release, by the reference rule (docs/reference.md#file-naming-and-indexing):
+        ``image/data/*.png``, 14-char names.
+        """
         prefix = version_prefix(version)
         folder = self.data_dir("image")
         if not folder.is_dir():
@@ -202,8 +206,8 @@ def _ensure_parent(path: Path) -> Path:
 def read_image(path: str | Path) -> np.ndarray:
     """Raw dual-fisheye frame as stored, RGB uint8 (H, 2H, 3) — (640, 1280, 3) for the real data.
 
-    Like the reference (§2.3), a frame taller than W/2 keeps only its top W/2 rows; one that is shorter or has
-    an odd width cannot hold two square lenses and is refused.
+    Like the reference (docs/reference.md#image-files), a frame taller than W/2 keeps only its top W/2 rows;
+    one that is shorter or has an odd width cannot hold two square lenses and is refused.
     """
     path = Path(path)
     if not path.is_file():
@@ -261,7 +265,9 @@ class LabelObject:
 
 
 def read_labels(path: str | Path) -> list[LabelObject]:
-    """Objects of one label file; lines are ``class h w l x y z yaw`` (KITTI size order, §1.4)."""
+    """Objects of one label file; lines are ``class h w l x y z yaw`` (KITTI size order,
+    docs/reference.md#label-files).
+    """
     path = Path(path)
     if not path.is_file():
         raise DatasetFormatError(path, "label file is missing")
@@ -479,7 +485,9 @@ def write_split(path: str | Path, train_indices: Sequence[int], test_indices: Se
 
 
 def contiguous_split(n_frames: int, val_start: int, val_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, val) indices with val = one contiguous block ``[val_start, val_start + val_len)`` (§1.7)."""
+    """(train, val) indices with val = one contiguous block ``[val_start, val_start + val_len)``
+    (docs/reference.md#split-pickle-and-sensor-metadata).
+    """
     if n_frames < 0 or val_len < 0 or val_start < 0 or val_start + val_len > n_frames:
         raise ValueError(
             f"validation block [{val_start}, {val_start + val_len}) does not fit {n_frames} frames"
@@ -491,7 +499,8 @@ def contiguous_split(n_frames: int, val_start: int, val_len: int) -> tuple[np.nd
 
 # ---------------------------------------------------------------------------------------------- os1.json
 def default_os1_metadata() -> dict:
-    """Minimal Ouster OS1-128 metadata with the keys the reference reads (§1.7).
+    """Minimal Ouster OS1-128 metadata with the keys the reference reads
+    (docs/reference.md#split-pickle-and-sensor-metadata).
 
     The per-beam shifts are a plausible OS1-128/2048 stagger pattern, not the real sensor's calibration.
     """
@@ -605,7 +614,8 @@ def check_layout(
         if not layout.timestamps_path(modality).is_file():
             raise DatasetLayoutError(f"missing file {layout.timestamps_path(modality)}", layout.root)
 
-    # The reference's only synchronisation check: every timestamps.txt has the same number of lines (§1.2).
+    # The reference's only synchronisation check: every timestamps.txt has the same number of lines
+    # (docs/reference.md#timestamps-and-synchronisation).
     counts = {
         m: len(read_timestamps(layout.timestamps_path(m)))
         for m in MODALITIES

@@ -2,10 +2,11 @@
 
 Two modes:
 
-* ``legacy`` reproduces the reference raster bit for bit (data_and_eval.md §4.2–4.4): truncated centre pixel,
-  rectangle rotated by degrees(−yaw) + 90 clockwise on screen, corners truncated to int32, inclusive
-  ``cv2.fillPoly``; Gaussian centre on the *rounded* centre; offsets summed where footprints overlap. Its
-  footprints are ≈ 1 px larger per dimension and ≈ 0.5 px shifted toward lower indices (§4.1, §6.3).
+* ``legacy`` reproduces the reference raster bit for bit (docs/reference.md#legacy-footprints,
+  #centre-heatmap, #centre-offsets): truncated centre pixel, rectangle rotated by degrees(−yaw) + 90 clockwise
+  on screen, corners truncated to int32, inclusive ``cv2.fillPoly``; Gaussian centre on the *rounded* centre;
+  offsets summed where footprints overlap. Its footprints are ≈ 1 px larger per dimension and ≈ 0.5 px
+  shifted toward lower indices (#footprint-bias).
 * ``exact`` samples the true rotated rectangle at cell centres (convention B: cell (r, c) has its centre at
   continuous (r + 0.5, c + 0.5)), puts the Gaussian and the offsets on the exact continuous centre, and gives an
   overlapped cell the offset of its nearest object.
@@ -23,11 +24,13 @@ import numpy as np
 from bev360.data.layout import VEHICLE_CLASSES, LabelObject
 from bev360.geometry.grid import BEVGrid
 
-#: Centre-heatmap Gaussian σ in pixels, and the value below which it is zeroed (data_and_eval.md §4.3).
+#: Centre-heatmap Gaussian σ in pixels, and the value below which it is zeroed
+#: (docs/reference.md#centre-heatmap).
 CENTER_SIGMA_PX = 3.0
 CENTER_FLOOR = 1e-3
 MODES = ("legacy", "exact")
-#: Label-class groups that can become ``bev_seg`` channels; "vehicle" is the benchmark's "Car" (§4.1).
+#: Label-class groups that can become ``bev_seg`` channels; "vehicle" is the benchmark's "Car"
+#: (docs/reference.md#label-files).
 CLASS_GROUPS: dict[str, tuple[str, ...]] = {"vehicle": VEHICLE_CLASSES, "pedestrian": ("Pedestrian",)}
 
 
@@ -123,7 +126,8 @@ def _center_offset(boxes: np.ndarray, mode: str, grid: BEVGrid) -> tuple[np.ndar
         heat[heat < CENTER_FLOOR] = 0.0
         np.maximum(center, heat, out=center)
         if mode == "legacy":
-            # Reference quirk (§4.4, §6.8): each object's offsets are masked by its own footprint and summed.
+            # Reference quirk (docs/reference.md#centre-offsets, #quirk-overlapping-offsets-summed): each
+            # object's offsets are masked by its own footprint and summed.
             offset[0] += d_row * mask
             offset[1] += d_col * mask
         else:

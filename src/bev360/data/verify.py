@@ -128,7 +128,8 @@ def _check_modalities(layout: L.Layout, report: VerifyReport, prefix: str | None
             f"timestamps.txt line counts disagree ({listing}); every present modality needs one line per frame"
         )
     elif counts and image_dir.is_dir():
-        # Timestamps cover every frame in the folder, whatever release the stems belong to (§1.2, §6.9).
+        # Timestamps cover every frame in the folder, whatever release the stems belong to
+        # (docs/reference.md#timestamps-and-synchronisation, #quirk-length-counts-timestamp-lines).
         n_ts, n_all = next(iter(counts.values())), len(_frame_names(image_dir, "image", None))
         if n_ts != n_all:
             report.problems.append(
@@ -161,7 +162,9 @@ def _check_split(layout: L.Layout, report: VerifyReport, n_frames: int) -> None:
         f"{'covers' if covers else 'does NOT cover'} 0..{n_frames - 1}, no overlap"
     )
     if not contiguous:
-        report.problems.append(f"{path}: test_indices is not one contiguous block (the real split is, §1.7)")
+        report.problems.append(
+            f"{path}: test_indices is not one contiguous block (the real split is: docs/reference.md#split-pickle-and-sensor-metadata)"
+        )
     if union.size and union[-1] >= n_frames:
         report.problems.append(f"{path}: index {int(union[-1])} is out of range for {n_frames} frames")
     elif not covers:

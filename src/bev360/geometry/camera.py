@@ -1,8 +1,8 @@
 """Dual-fisheye camera model of the Dur360BEV rig (Ricoh Theta S, upright re-arranged frame).
 
-Facts: docs/reference/data_and_eval.md §3 and model_and_training.md §1.3. The default camera reproduces the
-reference exactly: equidistant r(φ) = 2φ / FOV with FOV = 203°, the camera at the LiDAR origin with the LiDAR
-axes, front lens = right half of the upright 640 × 1280 frame, lens chosen by the sign of the forward axis.
+Facts: docs/reference.md#camera-model and #projection. The default camera reproduces the reference exactly:
+equidistant r(φ) = 2φ / FOV with FOV = 203°, the camera at the LiDAR origin with the LiDAR axes, front lens =
+right half of the upright 640 × 1280 frame, lens chosen by the sign of the forward axis.
 
 Coordinates
 -----------
@@ -21,9 +21,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-#: Field of view of each Ricoh Theta S lens used by the reference (data_and_eval.md §3.1).
+#: Field of view of each Ricoh Theta S lens used by the reference (docs/reference.md#camera-model).
 REFERENCE_FOV_DEG = 203.0
-#: Upright re-arranged frame size (H, W) (data_and_eval.md §1.3).
+#: Upright re-arranged frame size (H, W) (docs/reference.md#image-files).
 REFERENCE_IMAGE_SIZE = (640, 1280)
 
 

@@ -1,7 +1,7 @@
 """The ego-centred BEV grid shared by targets, models, the renderer and the visualisations.
 
-Facts: docs/reference/data_and_eval.md §3.3, §4.1 and §5.3. Orientation: row 0 is the cell 49.75 m ahead,
-column 0 the cell 49.75 m to the left; cell i has its centre at (size/2 − 0.5 − i)·resolution metres.
+Facts: docs/reference.md (#lifting-lattice, #bev-grid, #iou-crops). Orientation: row 0 is the cell 49.75 m
+ahead, column 0 the cell 49.75 m to the left; cell i has its centre at (size/2 − 0.5 − i)·resolution metres.
 The continuous pixel coordinate of a metric point is ``row = rows/2 − x/res``, ``col = cols/2 − y/res``
 (cell i covers [i, i + 1)).
 """
@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-#: Height samples per pillar in metres below the camera (down-positive), data_and_eval.md §3.3.
+#: Height samples per pillar in metres below the camera (down-positive), docs/reference.md#lifting-lattice.
 REFERENCE_HEIGHTS = (-3.375, -2.125, -0.875, 0.375, 1.625, 2.875, 4.125, 5.375)
-#: Evaluation ranges in metres (full side of the centred square), data_and_eval.md §5.3.
+#: Evaluation ranges in metres (full side of the centred square), docs/reference.md#iou-crops.
 REFERENCE_RANGES_M = (100, 50, 20)
 
 

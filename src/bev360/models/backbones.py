@@ -1,7 +1,7 @@
 """Image backbones: timm feature extractors truncated after the stride-16 stage.
 
-Facts: model_and_training.md §2.1 (ResNet-101 to layer3), §3.1 (EfficientNet-b4 stem + blocks 0–21), §1.1 (input
-normalisation), §6 (parameter counts).
+Facts: docs/reference.md (#dense-image-encoder-and-neck: ResNet-101 to layer3; #efficientnet-backbone:
+EfficientNet-b4 stem + blocks 0–21; #input-normalisation; #parameter-counts).
 """
 
 from __future__ import annotations
@@ -15,15 +15,18 @@ import torch
 from timm.layers import DropPath
 from torch import Tensor, nn
 
-#: Per-channel statistics of the Dur360BEV images used by the dense reference (model_and_training.md §1.1).
+#: Per-channel statistics of the Dur360BEV images used by the dense reference
+#: (docs/reference.md#input-normalisation).
 DUR360BEV_MEAN = (0.2941, 0.3056, 0.3148)
 DUR360BEV_STD = (0.3561, 0.3668, 0.3749)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-#: Stochastic-depth rate of the reference EfficientNet, linear in the kept block index (§3.1).
+#: Stochastic-depth rate of the reference EfficientNet, linear in the kept block index
+#: (docs/reference.md#efficientnet-backbone).
 EFFICIENTNET_DROP_PATH = 0.2
-#: BatchNorm of the reference EfficientNet library (PyTorch momentum convention), §3.1.
+#: BatchNorm of the reference EfficientNet library (PyTorch momentum convention),
+#: docs/reference.md#quirk-efficientnet-batchnorm-settings.
 EFFICIENTNET_PAPER_BN = {"bn_momentum": 0.01, "bn_eps": 1e-3}
 
 NORMALIZATIONS = ("imagenet", "dur360bev", "center", "none", "auto")

@@ -1,4 +1,6 @@
-"""BEV prediction heads: segmentation logits, centerness and offsets (model_and_training.md §2.4, §3.8)."""
+"""BEV prediction heads: segmentation logits, centerness and offsets
+(docs/reference.md#bev-u-net-and-dense-heads, #sparse-heads).
+"""
 
 from __future__ import annotations
 
@@ -15,8 +17,9 @@ HEAD_CHANNELS = {"seg": 1, "center": 1, "offset": 2}
 class DenseHeads(nn.Module):
     """Dense heads (3×3 conv, InstanceNorm2d, ReLU, 1×1 conv): seg logits, sigmoid centerness, offsets.
 
-    The reference's ``feat`` head is left out: it feeds no loss and never receives a gradient (§9.2).
-    ``mid_channels`` defaults to ``in_channels``, as in the reference (128 → 128).
+    The reference's ``feat`` head is left out: it feeds no loss and never receives a gradient
+    (docs/reference.md#quirk-dead-feat-head). ``mid_channels`` defaults to ``in_channels``, as in the
+    reference (128 → 128).
     """
 
     def __init__(self, in_channels: int = 128, mid_channels: int | None = None) -> None:
@@ -63,7 +66,9 @@ class _SparseHead(nn.Module):
 
 
 class SparseHeads(nn.Module):
-    """Heads of the coarse/fine sampler as masked-dense submanifold convs; inactive cells output 0 (§3.8)."""
+    """Heads of the coarse/fine sampler as masked-dense submanifold convs; inactive cells output 0
+    (docs/reference.md#sparse-heads).
+    """
 
     def __init__(self, in_channels: int = 128, mid_channels: int = 128) -> None:
         super().__init__()

@@ -1,6 +1,7 @@
 """Necks fusing the stride-8 and stride-16 backbone maps into one 128-channel stride-8 map.
 
-Facts: model_and_training.md §2.1 (upsample-concat, dense) and §3.2 (AGP, coarse/fine).
+Facts: docs/reference.md#dense-image-encoder-and-neck (upsample-concat, dense) and #agp-neck (AGP,
+coarse/fine).
 """
 
 from __future__ import annotations

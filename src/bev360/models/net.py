@@ -23,9 +23,9 @@ class BEVNet(nn.Module):
         neck: callable completed with ``in_channels=backbone.channels``, a ready module, or None for the
             sampler class's ``default_neck``.
         grid, camera: BEV lattice and camera (defaults: the reference 200 × 200 grid and 203° camera).
-        rand_flip: the reference's random horizontal image flip, undone on the neck output (§2.5); None →
-            follow the sampler's ``rand_flip`` (on for the dense sampler under compat "paper"). Active in
-            train and eval, as the reference.
+        rand_flip: the reference's random horizontal image flip, undone on the neck output
+            (docs/reference.md#random-flips); None → follow the sampler's ``rand_flip`` (on for the dense
+            sampler under compat "paper"). Active in train and eval, as the reference.
     """
 
     def __init__(

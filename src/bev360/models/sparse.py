@@ -1,6 +1,7 @@
 """Pure-PyTorch sparse 2D ops on lists of active BEV sites, standing in for spconv.
 
-Facts: model_and_training.md §3.7 (the layers of the coarse/fine U-Net) and §3.10 (their exact dense emulation).
+Facts: docs/reference.md#sparse-u-net (the layers of the coarse/fine U-Net) and #dense-emulation-of-sparse-ops
+(their exact dense emulation).
 
 A level of the U-Net is a :class:`SparseLayout` (the active sites: ``(N, 3)`` integer ``[batch, row, col]``
 indices on a ``B × H × W`` grid) plus a ``(N, C)`` feature matrix, together a :class:`SparseMap`. Every op has two
@@ -13,7 +14,7 @@ exact implementations:
   Cheaper when the grid is (nearly) full, as at the coarse levels and at evaluation.
 
 ``"auto"`` picks ``"gather"`` below ``dense_threshold`` occupancy and ``"dense"`` above. Both give the same numbers
-(up to float rounding); the tests check each against the §3.10 dense emulation.
+(up to float rounding); the tests check each against the dense emulation (#dense-emulation-of-sparse-ops).
 
 No op reads device data back to the host except the ``nonzero`` that lists a data-dependent active set
 (``SparseLayout.from_mask``); a layout that covers its whole grid (:meth:`SparseLayout.full`, and every pooling of
@@ -348,7 +349,8 @@ def sparse_inverse_conv2d(
 ) -> SparseMap:
     """Inverse (transposed) conv of a pooled level back onto ``target`` (the pre-pool active set).
 
-    Equals ``conv_transpose2d`` on the zero-filled coarse grid read at ``target``'s sites (§3.10).
+    Equals ``conv_transpose2d`` on the zero-filled coarse grid read at ``target``'s sites
+    (docs/reference.md#dense-emulation-of-sparse-ops).
     """
     c_in, c_out, kh, kw = weight.shape
     if x.channels != c_in:

@@ -1,5 +1,6 @@
 """Synthetic Dur360BEV: street scenes sampled per frame, ray-cast through the dual-fisheye camera, written in
-the official on-disk layout (data_and_eval.md §1) so that every reader, check and model runs on it unchanged.
+the official on-disk layout (docs/reference.md#dataset-layout) so that every reader, check and model runs on
+it unchanged.
 
 One job per module: :mod:`.scene` (the scene model), :mod:`.sampling` (drawing scenes from a seed),
 :mod:`.render` (the ray-cast renderer), :mod:`.lidar` (OS1-128 sweeps) and :mod:`.writer` (the layout on
@@ -8,18 +9,19 @@ disk, workers, resume). The package re-exports the names callers use, e.g. ``syn
 What a generated root holds, and the choices behind it:
 
 * ``image/data/*.png`` store the RAW camera arrangement (``upright_to_raw`` of the rendered upright frame,
-  §2.3), so the dataset's ``raw_to_upright`` is exercised exactly as on real data.
-* ``labels/data/*.txt`` use the real ``class h w l x y z yaw`` lines (§1.4). ``z`` is the **box centre**
-  (the reference leaves centre vs bottom unverified; the rasteriser ignores z either way). Vehicles are
-  ``Car``/``Bus``/``Truck``; distractors are labelled ``Pedestrian``, ``Cyclist``, ``Pole`` and ``Tree``
+  #image-re-arrangement), so the dataset's ``raw_to_upright`` is exercised exactly as on real data.
+* ``labels/data/*.txt`` use the real ``class h w l x y z yaw`` lines (#label-files). ``z`` is the **box
+  centre** (the reference leaves centre vs bottom unverified; the rasteriser ignores z either way). Vehicles
+  are ``Car``/``Bus``/``Truck``; distractors are labelled ``Pedestrian``, ``Cyclist``, ``Pole`` and ``Tree``
   (only Pedestrian is a class the reference keeps). Buildings and hedges are left unlabelled, as a 3D box
-  annotation tool would. The ego car (roof visible below the camera) is never labelled (§1.4).
-* ``oxts/data/*.txt`` hold one line of 6 floats (§1.6) along a plausible drive near Durham.
+  annotation tool would. The ego car (roof visible below the camera) is never labelled (#label-files).
+* ``oxts/data/*.txt`` hold one line of 6 floats (#oxts-files) along a plausible drive near Durham.
 * ``ouster_points/`` exists **only** with ``lidar=True``. Without LiDAR the whole modality folder is absent
   (no data, no ``timestamps.txt``, no ``dataformat.txt``), so the timestamp line counts of all *present*
   modalities agree and a camera-only set passes ``check_layout(require_lidar=False)``.
-* ``metadata/dataset_indices.pkl`` holds one contiguous held-out block starting at 70 % of the frames,
-  like the real split (11510/16407 ≈ 0.70, §1.7); ``metadata/os1.json`` and ``md5sums.txt`` complete it.
+* ``metadata/dataset_indices.pkl`` holds one contiguous held-out block starting at 70 % of the frames, like
+  the real split (11510/16407 ≈ 0.70, #split-pickle-and-sensor-metadata); ``metadata/os1.json`` and
+  ``md5sums.txt`` complete it.
 
 Frames are independent given ``(seed, index)``: the per-frame generator is ``np.random.default_rng([seed,
 index])``, so any number of workers writes the same bytes and an interrupted run resumes by rendering only

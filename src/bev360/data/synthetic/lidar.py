@@ -23,8 +23,8 @@ LIDAR_SCAN_NS = 100_000_000
 def lidar_rays(os1: dict) -> np.ndarray:
     """(128 · 2048, 3) unit rays of the OS1-128 in stored (staggered, row-major) order.
 
-    Destaggered column v looks at azimuth π·(1 − 2(v + ½)/W) (forward at the centre column, left on the
-    left); stored column j of ring u is destaggered column (j + shift[u]) mod W (data_and_eval.md §2.4).
+    Destaggered column v looks at azimuth π·(1 − 2(v + ½)/W) (forward at the centre column, left on the left);
+    stored column j of ring u is destaggered column (j + shift[u]) mod W (docs/reference.md#lidar-images).
     """
     fmt = os1["data_format"]
     rows, cols = int(fmt["pixels_per_column"]), int(fmt["columns_per_frame"])
@@ -49,7 +49,7 @@ def render_lidar(scene: Scene, os1: dict | None = None) -> np.ndarray:
     """Ray-cast one OS1-128 sweep: float32 (128 · 2048, 9) ``x y z intensity t reflectivity ring ambient range``.
 
     Misses (sky, beyond 120 m) have x = y = z = intensity = reflectivity = range = 0; like a real sensor
-    they keep their ring, time and ambient values. Range is in millimetres (§1.5).
+    they keep their ring, time and ambient values. Range is in millimetres (docs/reference.md#lidar-files).
     """
     os1 = os1 or L.default_os1_metadata()
     fmt = os1["data_format"]

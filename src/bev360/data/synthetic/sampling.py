@@ -327,7 +327,9 @@ def _sample_street_furniture(rng, roads, placer, ground_z, objects) -> None:
 
 
 def _ego_parts(ground_z: float) -> tuple[Part, ...]:
-    """The ego car's body under the camera mast (its roof is what the lower lens edge sees, §3.6)."""
+    """The ego car's body under the camera mast (its roof is what the lower lens edge sees,
+    docs/reference.md#image-side-facts).
+    """
     roof = placed_box(0.0, 0.0, 0.0, ground_z, -0.3, 0.0, 1.10, 1.45, 2.4, 1.6, (0.16, 0.17, 0.19))
     body = placed_box(0.0, 0.0, 0.0, ground_z, -0.3, 0.0, 0.30, 1.10, 4.6, 1.85, (0.16, 0.17, 0.19))
     return (roof, body)

@@ -49,7 +49,8 @@ __all__ = [
 DEFAULT_ROOT = "data/synthetic"
 #: Frames of the default set: enough for the CPU quickstart, generated in a few minutes on 2 cores.
 DEFAULT_FRAMES = 480
-#: Start of the held-out block as a fraction of the frames (real split: 11510 / 16407, data_and_eval.md §1.7).
+#: Start of the held-out block as a fraction of the frames (real split: 11510 / 16407,
+#: docs/reference.md#split-pickle-and-sensor-metadata).
 VAL_START_FRACTION = 0.70
 
 

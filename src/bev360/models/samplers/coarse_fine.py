@@ -1,6 +1,7 @@
 """Coarse/fine (PointBeV-style) BEV sampler: sampled pillars → embedding + height MLP → sparse U-Net → sparse heads.
 
-Facts: model_and_training.md §3.3–§3.9 (architecture), §4.5 (losses), §6.2 (parameter counts), §9.3 (quirks).
+Facts: docs/reference.md (#coarse-fine-model: architecture; #coarse-fine-loss-masking: losses;
+#coarse-fine-parameter-counts; #reference-quirks: quirks).
 
 Training runs two passes through the same layers: N_coarse random pillars, then N_fine pillars around the
 N_anchor best coarse scores; the two outputs are averaged where both sampled. Evaluation runs one pass over all
@@ -9,7 +10,8 @@ number of sampled pillars.
 
 ``compat="paper"`` keeps the reference behaviour that moves published numbers: one coarse permutation shared by
 the batch, fine truncation in raster order of the lattice index (not by score), and a Fourier embedding of raw
-metres (x forward, y left, z **down**, the reference's frame, §1.2), which aliases to a handful of codes (§9.3.2).
+metres (x forward, y left, z **down**, the reference's frame, #lifting-lattice), which aliases to a handful of
+codes (#quirk-raw-metre-embedding).
 ``compat="clean"`` draws one permutation per sample, keeps the best-scoring fine pillars, and embeds grid
 coordinates normalised to [−1, 1] (``BEVGrid.normalized_coords``).
 
@@ -63,7 +65,9 @@ register_optimizer_step_post_hook(_count_optimizer_step)
 
 
 def fourier_frequencies(num_freqs: int) -> list[float]:
-    """Frequencies b_k = 2^(k−1) in integer arithmetic: {0, 1, 2, 4, …} (b_0 = 0 as the reference, §3.4)."""
+    """Frequencies b_k = 2^(k−1) in integer arithmetic: {0, 1, 2, 4, …} (b_0 = 0 as the reference,
+    docs/reference.md#coordinate-embedding-and-height-mlp).
+    """
     return [float(2 ** (k - 1)) if k > 0 else 0.0 for k in range(num_freqs)]
 
 
@@ -91,7 +95,8 @@ class FourierEmbedding(nn.Module):
         """(..., 3) coordinates → (..., 6F) Fourier features, ordered [cos_0..cos_F−1, sin_0..sin_F−1] per axis."""
         b = self.freq_table.to(device=coords.device, dtype=torch.float64)
         # Phases reduced modulo one period in float64: b·p reaches 64·50 = 3200 cycles for raw metres, where
-        # float32 would lose ~1e-3 rad; the exact aliasing of §9.3.2 then holds to rounding.
+        # float32 would lose ~1e-3 rad; the exact aliasing
+        # (docs/reference.md#quirk-raw-metre-embedding) then holds to rounding.
         cycles = coords.to(torch.float64)[..., None] * b
         phase = 2.0 * math.pi * (cycles - torch.floor(cycles))
         enc = torch.cat((torch.cos(phase), torch.sin(phase)), dim=-1)  # (..., 3, 2F)
@@ -106,8 +111,9 @@ class FourierEmbedding(nn.Module):
 class SparseBasicBlock(nn.Module):
     """Two SubM 3×3 convs with BN (ReLU after the first), then the residual add when widths match, then ReLU.
 
-    A block that changes width has no residual, as the reference (§9.3.5); its 1×1+BN "downsample" branch,
-    computed there but never added, is left out here.
+    A block that changes width has no residual, as the reference
+    (docs/reference.md#quirk-dead-downsample-branch); its 1×1+BN "downsample" branch, computed there but never
+    added, is left out here.
     """
 
     def __init__(self, in_channels: int, out_channels: int, mode: str, dense_threshold: float) -> None:
@@ -143,7 +149,8 @@ class _UpStage(nn.Module):
 
 
 class SparseUNet(nn.Module):
-    """The §3.7 sparse U-Net (mid_c = 64): 7×7 stem, 3 levels of blocks and max-pools, 3 inverse convs + skips.
+    """The sparse U-Net of docs/reference.md#sparse-u-net (mid_c = 64): 7×7 stem, 3 levels of blocks and
+    max-pools, 3 inverse convs + skips.
 
     ``fine_mode`` sets how the two finest levels (the input grid and its first pooling) compute ("auto": gather
     below ``dense_threshold`` occupancy, masked-dense above); the coarser levels are nearly full after two
@@ -254,7 +261,8 @@ class CoarseFineSampler(nn.Module):
         uv = camera.project(lattice).reshape(num_cells, n_h, 2)
         self.register_buffer("lattice_uv", uv.to(torch.float32), persistent=False)
         if compat == "paper":
-            # The reference's frame for the embedding: x forward, y left, z down (raw metres, §1.2).
+            # The reference's frame for the embedding: x forward, y left, z down (raw metres,
+            # docs/reference.md#quirk-raw-metre-embedding).
             coords = torch.stack((lattice[..., 0], lattice[..., 1], -lattice[..., 2]), dim=-1)
         else:
             coords = grid.normalized_coords(torch.float64)
@@ -281,7 +289,9 @@ class CoarseFineSampler(nn.Module):
 
     @classmethod
     def default_neck(cls, in_channels: tuple[int, int]) -> nn.Module:
-        """The neck this sampler is paired with in the reference: AGP to 128 channels (§3.2)."""
+        """The neck this sampler is paired with in the reference: AGP to 128 channels
+        (docs/reference.md#agp-neck).
+        """
         from bev360.models.necks import AGPNeck
 
         return AGPNeck(in_channels, out_channels=128)
@@ -314,7 +324,8 @@ class CoarseFineSampler(nn.Module):
     def coarse_indices(self, batch_size: int, device: torch.device) -> Tensor:
         """(B, n_coarse) flat BEV indices (row·cols + col) of random distinct pillars."""
         if self.compat == "paper":
-            # The reference draws one permutation per forward, shared by every sample (§3.5).
+            # The reference draws one permutation per forward, shared by every sample
+            # (docs/reference.md#quirk-shared-coarse-permutation).
             perm = torch.randperm(self.num_cells, device=device)[: self.n_coarse]
             return perm.expand(batch_size, -1)
         return torch.rand(batch_size, self.num_cells, device=device).topk(self.n_coarse, dim=1).indices
@@ -325,8 +336,9 @@ class CoarseFineSampler(nn.Module):
         The top ``n_anchor`` scores per sample are dilated by a ``fine_window`` square (max-pool). Active pillars
         (inside a window) come first, then uniformly random inactive ones fill up to ``n_fine``. Among active ones,
         "clean" ranks by the window's best anchor score (the max-pooled score), so truncation keeps the best
-        neighbourhoods; "paper" ranks by raster order of the reference lattice index (§3.6, §9.3.8). One batched
-        topk over a sort key; active keys lie in (1, 2], random keys in [0, 1).
+        neighbourhoods; "paper" ranks by raster order of the reference lattice index
+        (docs/reference.md#fine-sampling, #quirk-fine-truncation-in-raster-order). One batched topk over a
+        sort key; active keys lie in (1, 2], random keys in [0, 1).
         """
         b, _, rows, cols = score.shape
         flat = score.detach().to(torch.float32).reshape(b, rows * cols)
@@ -340,7 +352,8 @@ class CoarseFineSampler(nn.Module):
         dilated = F.max_pool2d(anchors.view(b, 1, rows, cols), k, 1, k // 2).reshape(b, rows * cols)
         active = dilated > 0
         if self.compat == "paper":
-            # Lattice raster index of BEV cell (row, col): the lattice runs rear→front and right→left (§3.4),
+            # Lattice raster index of BEV cell (row, col): the lattice runs rear→front and right→left
+            # (docs/reference.md#feature-pulling),
             # i.e. the reverse of the BEV flat order.
             raster = (rows * cols - 1) - torch.arange(rows * cols, device=flat.device, dtype=torch.float32)
             rank = 2.0 - raster / (rows * cols)
@@ -421,7 +434,8 @@ class CoarseFineSampler(nn.Module):
         if self.embedding is not None:
             emb = self._dense_embedding() if idx is None else self.embedding(self.embed_coords[idx])
             pts = pts + emb.to(pts.dtype)
-        # Channel-major then height, as the reference's (C·H) rearrangement (§3.4.4).
+        # Channel-major then height, as the reference's (C·H) rearrangement
+        # (docs/reference.md#coordinate-embedding-and-height-mlp).
         return self.height_mlp(pts.transpose(2, 3).reshape(b, n, c * n_h))
 
     def _heads(self, y: SparseMap) -> dict[str, Tensor]:
@@ -469,7 +483,8 @@ class CoarseFineSampler(nn.Module):
             score = torch.sigmoid(coarse["seg"]) * coarse_mask
             fine_idx = self.select_fine(score)
         fine, fine_mask = self._pass(feats, fine_idx)
-        # Average where both passes sampled a cell (seg logits, post-sigmoid centerness, offsets), §3.9.
+        # Average where both passes sampled a cell (seg logits, post-sigmoid centerness, offsets),
+        # docs/reference.md#merging-coarse-and-fine-passes.
         count = (coarse_mask.to(coarse["seg"].dtype) + fine_mask.to(coarse["seg"].dtype)).clamp_min(1.0)
         out = {k: (coarse[k] + fine[k]) / count for k in OUTPUT_KEYS}
         return {**out, "mask": coarse_mask | fine_mask}

@@ -1,7 +1,7 @@
 """Dense sampler (Simple-BEV style): every lattice point bilinearly sampled, heights folded into channels.
 
-Facts: model_and_training.md §2.2 (lifting), §2.3 (height compressor), §2.4 (BEV U-Net, heads), §2.5 (flips),
-§9.2 (4D sampling straight into the (C·Y, Z, X) layout, constant projection table).
+Facts: docs/reference.md (#dense-lifting: lifting, 4D sampling straight into the (C·Y, Z, X) layout, constant
+projection table; #height-compressor; #bev-u-net-and-dense-heads; #random-flips).
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ def dense_sampling_grid(grid: BEVGrid, camera: DualFisheyeCamera) -> Tensor:
 
 
 class UpsamplingAdd(nn.Module):
-    """Bilinear ×2 → 1×1 conv (no bias) → InstanceNorm2d → add the skip; no activation (§2.4)."""
+    """Bilinear ×2 → 1×1 conv (no bias) → InstanceNorm2d → add the skip; no activation
+    (docs/reference.md#bev-u-net-and-dense-heads).
+    """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
@@ -42,7 +44,9 @@ class UpsamplingAdd(nn.Module):
 
 
 class BEVUNet(nn.Module):
-    """ResNet-18-style BEV U-Net of the dense model (§2.4): 128 ch in, 128 ch out, same spatial size."""
+    """ResNet-18-style BEV U-Net of the dense model (docs/reference.md#bev-u-net-and-dense-heads): 128 ch in,
+    128 ch out, same spatial size.
+    """
 
     def __init__(self, in_channels: int = 128) -> None:
         super().__init__()
@@ -118,7 +122,9 @@ class DenseSampler(nn.Module):
         return UpsampleConcatNeck(in_channels)
 
     def lift(self, feats: Tensor) -> Tensor:
-        """(B, C, h, w) stride-8 features → (B, C·Y, R, C') BEV volume, channel index c·Y + y (§2.3)."""
+        """(B, C, h, w) stride-8 features → (B, C·Y, R, C') BEV volume, channel index c·Y + y
+        (docs/reference.md#height-compressor).
+        """
         if feats.dim() != 4 or feats.shape[1] != self.in_channels:
             raise ValueError(
                 f"DenseSampler built for {self.in_channels}-channel (B, C, h, w) features, got {tuple(feats.shape)}"
@@ -153,7 +159,8 @@ class DenseSampler(nn.Module):
 
     @staticmethod
     def _draw_flips(batch: int, device: torch.device) -> tuple[Tensor, Tensor]:
-        # Per sample, two independent fair coins: lateral (X, columns) and forward/back (Z, rows), §2.5.
+        # Per sample, two independent fair coins: lateral (X, columns) and forward/back (Z, rows),
+        # docs/reference.md#random-flips.
         coins = torch.rand(2, batch, device=device) < 0.5
         return coins[0], coins[1]
 
