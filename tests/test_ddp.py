@@ -227,3 +227,33 @@ def test_two_process_fit_and_post_fit_test(uneven_dataset: Path, tmp_path: Path)
     assert metrics["test/loss"] == pytest.approx(single["test/loss"], rel=1e-5)
     for name in METRICS:
         assert metrics[f"test/{name}"] == pytest.approx(single[f"test/{name}"], abs=1e-6), name
+
+
+@pytest.mark.slow
+def test_the_ddp_recipe_in_the_trainer_config_runs_as_written(tmp_path, tiny_dataset):
+    """The command in conf/trainer/ddp.yaml's comment fits and tests on two CPU processes (coarse/fine sampler,
+    sync_batchnorm as configured), writing one run record."""
+    import re
+    import subprocess
+    import sys
+
+    from bev360.config import CONFIG_DIR
+    from bev360.record import read_record
+
+    comment = (CONFIG_DIR / "trainer" / "ddp.yaml").read_text()
+    recipe = re.search(r"`python -m (bev360\.train [^`]+)`", comment).group(1).split()
+    assert recipe[:2] == ["bev360.train", "debug=smoke"] and "trainer=ddp" in recipe
+    data = [f"data.root={tiny_dataset}", "data.synthetic=null", *TINY_GRID, "sampler=coarse_fine"]
+    data += ["model.sampler.n_coarse=400", "model.sampler.n_anchor=20", "model.sampler.n_fine=400"]
+    cmd = [
+        sys.executable,
+        "-m",
+        *recipe,
+        *data,
+        f"paths.log_dir={tmp_path}",
+        "hydra.run.dir=" + str(tmp_path / "run"),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = read_record(tmp_path / "run" / "metrics.json", legacy=False)
+    assert record.stage == "test" and record.sampler == "coarse_fine" and record.steps > 0

@@ -1,5 +1,6 @@
-# Distributed data parallel; data.batch_size is per process. CPU simulation (gloo):
-# `trainer=ddp trainer.accelerator=cpu trainer.devices=2 trainer.strategy=ddp_spawn trainer.precision=32-true`
+# Distributed data parallel; data.batch_size is per process. CPU simulation (gloo), fit and post-fit test:
+# `python -m bev360.train debug=smoke trainer=ddp trainer.accelerator=cpu trainer.devices=2 trainer.precision=32-true`
+# (`trainer.strategy=ddp_spawn` trains too, but its post-fit test cannot append to the fit's CSV log: use logger=none)
 # (SyncBatchNorm has no CPU implementation: there the plugin below warns and leaves batch norms per process).
 defaults:
   - default
