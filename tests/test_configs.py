@@ -20,6 +20,30 @@ SAMPLERS = {"dense": "DenseSampler", "coarse_fine": "CoarseFineSampler"}
 LOSSES = {"focal": "focal", "bce": "bce"}
 COMPATS = ("clean", "paper")
 PATHS = ["paths.output_dir=/tmp/bev360-test-out", "paths.log_dir=/tmp/bev360-test-logs"]
+#: Every compat switch → the model node that reads it ("" = the module itself), and for the sampler's switches the
+#: one sampler option that takes them (docs/reference.md#reference-quirks).
+SWITCH_PARTS = {
+    "zero_grad": "",
+    "divide_accumulated_loss": "",
+    "scheduler_extra_steps": "",
+    "double_count_last_batch": "",
+    "mask_loss_to_sampled_cells": "loss",
+    "normalize": "backbone",
+    "reference_batchnorm": "backbone",
+    "bev_flips": "sampler",
+    "shared_coarse_permutation": "sampler",
+    "fine_order": "sampler",
+    "embedding_coords": "sampler",
+}
+SAMPLER_SWITCHES = {
+    "dense": {"bev_flips"},
+    "coarse_fine": {"shared_coarse_permutation", "fine_order", "embedding_coords"},
+}
+
+
+def _switch_node(model: dict, switch: str) -> dict:
+    part = SWITCH_PARTS[switch]
+    return model[part] if part else model
 
 
 def test_group_options_on_disk_match_the_contract() -> None:
@@ -44,9 +68,15 @@ def test_every_combination_composes(backbone: str, sampler: str, loss: str, comp
     assert model["sampler"]["_target_"].endswith(SAMPLERS[sampler])
     assert model["sampler"]["_partial_"] is True
     assert model["loss"]["seg"] == LOSSES[loss]
-    # compat reaches every part that reads it
+    # every switch of the compat option reaches the part that reads it; no part keeps a mode string
+    switches = OmegaConf.to_container(cfg.compat, resolve=True)
+    for switch in SWITCH_PARTS:
+        if SWITCH_PARTS[switch] == "sampler" and switch not in SAMPLER_SWITCHES[sampler]:
+            assert switch not in model["sampler"]
+            continue
+        assert _switch_node(model, switch)[switch] == switches[switch]
     for part in (model, model["backbone"], model["sampler"], model["loss"]):
-        assert part["compat"] == compat
+        assert "compat" not in part
     assert "neck" not in model  # `neck: null`: the sampler's default neck
 
 
@@ -194,10 +224,55 @@ def test_model_instantiates_and_predicts_on_the_grid(backbone: str, sampler: str
     assert 0 < model.params_m == sum(p.numel() for p in model.net.parameters()) / 1e6
 
 
+def test_compat_options_set_the_same_switches_with_opposite_values() -> None:
+    clean = OmegaConf.to_container(compose_config("train", PATHS).compat)
+    paper = OmegaConf.to_container(compose_config("train", ["compat=paper", *PATHS]).compat)
+    assert (clean.pop("name"), paper.pop("name")) == ("clean", "paper")
+    assert set(clean) == set(paper) == set(SWITCH_PARTS)
+    assert all(clean[key] != paper[key] for key in clean)  # paper turns every quirk on
+
+
+@pytest.mark.parametrize("switch", sorted(SWITCH_PARTS))
+def test_one_switch_alone_changes_only_its_part(switch: str) -> None:
+    """`compat.<switch>=<paper value>` on top of compat=clean changes that one key of the model config."""
+    paper = compose_config("train", ["compat=paper", *PATHS]).compat[switch]
+    value = str(paper).lower() if isinstance(paper, bool) else paper
+    sampler = [f"sampler={s}" for s, names in SAMPLER_SWITCHES.items() if switch in names]
+    base = [*sampler, "backbone=efficientnet_b0", *PATHS]
+    clean = resolved_config(compose_config("train", base))
+    flipped = resolved_config(compose_config("train", [*base, f"compat.{switch}={value}"]))
+    assert flipped["compat"] == {**clean["compat"], switch: paper} and flipped["compat"]["name"] == "clean"
+    a, b = _leaves(clean), _leaves(flipped)
+    changed = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+    assert changed == {f"compat.{switch}", ".".join(filter(None, ("model", SWITCH_PARTS[switch], switch)))}
+
+
+def _leaves(node: object, prefix: str = "") -> dict[str, object]:
+    """A nested dict as {dotted.path: leaf value}."""
+    if not isinstance(node, dict):
+        return {prefix: node}
+    return {
+        k: v
+        for key, sub in node.items()
+        for k, v in _leaves(sub, f"{prefix}.{key}" if prefix else key).items()
+    }
+
+
+def test_bev_flips_alone_flips_only_the_dense_model() -> None:
+    clean = instantiate(compose_config("train", [*TINY_GRID, *PATHS]).model)
+    flips = instantiate(compose_config("train", ["compat.bev_flips=true", *TINY_GRID, *PATHS]).model)
+    assert flips.net.sampler.bev_flips and flips.net.rand_flip
+    assert not clean.net.sampler.bev_flips and not clean.net.rand_flip
+    # everything else stays clean
+    assert flips.hparams == clean.hparams and flips.loss.mask_loss_to_sampled_cells
+    assert flips.net.backbone.normalize == "imagenet" and not flips.val_iou.double_count_last
+
+
 def test_paper_compat_reaches_metric_loss_and_backbone() -> None:
     cfg = compose_config("train", ["compat=paper", *TINY_GRID, *PATHS])
     model = instantiate(cfg.model)
-    assert model.compat == "paper" and model.loss.compat == "paper"
+    assert not model.hparams.zero_grad and not model.hparams.divide_accumulated_loss
+    assert model.hparams.scheduler_extra_steps == 100 and not model.loss.mask_loss_to_sampled_cells
     assert model.val_iou.double_count_last and model.test_iou.double_count_last
     assert model.net.backbone.normalize == "dur360bev"  # resnet under paper: the dataset statistics
     clean = instantiate(compose_config("train", [*TINY_GRID, *PATHS]).model)
@@ -248,7 +323,10 @@ def test_every_option_builds_inside_every_experiment(
     net = model.net
     assert type(net.sampler).__name__ == SAMPLERS[sampler]
     assert type(net.neck).__name__ == NECKS[neck]
-    assert net.backbone.name == backbone and model.loss.seg == loss and model.compat == compat
+    assert net.backbone.name == backbone and model.loss.seg == loss
+    paper = compat == "paper"  # the experiment keeps the compat option's switches
+    assert model.hparams.zero_grad is not paper and model.loss.mask_loss_to_sampled_cells is not paper
+    assert net.backbone.reference_batchnorm is paper and model.val_iou.double_count_last is paper
     # one BEV width and one neck width, honoured by whichever sampler and neck were chosen
     assert net.neck.out_channels == net.sampler.in_channels
     assert net.neck.out_channels == cfg.model.neck.out_channels

@@ -80,3 +80,23 @@ def test_eval_refuses_weights_of_another_architecture(trained_run, compose_eval,
     torch.save(ckpt, other)
     with pytest.raises(RuntimeError, match="does not fit"):
         evaluate(compose_eval(f"ckpt_path={other}"))
+
+
+def test_eval_rebuilds_the_stored_switches_and_keeps_the_compat_label(
+    trained_run, compose_eval, tmp_path: Path
+) -> None:
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    stored = ckpt[CONFIG_KEY]
+    assert trained_run["summary"]["compat"] == stored["compat"]["name"] == "clean"
+    # the model node holds plain switches, no mode string
+    assert "compat" not in stored["model"] and stored["model"]["double_count_last_batch"] is False
+    # a paper-style run: switches in the model node, its label in compat.name; eval.yaml's own compat is clean
+    stored["model"]["double_count_last_batch"] = True
+    stored["model"]["loss"]["mask_loss_to_sampled_cells"] = False
+    stored["compat"]["name"] = "paper"
+    paper = tmp_path / "paper.ckpt"
+    torch.save(ckpt, paper)
+    _, objects = evaluate(compose_eval(f"ckpt_path={paper}"))
+    model = objects["model"]
+    assert model.test_iou.double_count_last and not model.loss.mask_loss_to_sampled_cells
+    assert objects["record"].compat == "paper"

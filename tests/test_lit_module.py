@@ -1,4 +1,4 @@
-"""BEVLitModule: logged keys, optimizer/scheduler completion, compat "paper" gradients, checkpoint contents."""
+"""BEVLitModule: logged keys, optimizer/scheduler completion, the reference's gradient quirks, checkpoint contents."""
 
 from __future__ import annotations
 
@@ -44,23 +44,34 @@ class RandomFrames(Dataset):
         }
 
 
-def make_module(compat: str = "clean", optimizer=None, scheduler="onecycle", **kwargs) -> BEVLitModule:
+#: The switches conf/compat/paper.yaml sets for the module, the backbone and the loss (the dense sampler's flips
+#: stay off: the gradient tests need identical gradients for identical batches).
+PAPER_MODULE = {
+    "zero_grad": False,
+    "divide_accumulated_loss": False,
+    "double_count_last_batch": True,
+    "scheduler_extra_steps": 100,
+}
+PAPER_BACKBONE = {"normalize": "reference", "reference_batchnorm": True}
+PAPER_LOSS = {"mask_loss_to_sampled_cells": False}
+
+
+def make_module(paper: bool = False, optimizer=None, scheduler="onecycle", **kwargs) -> BEVLitModule:
+    """A small dense module; ``paper`` turns on every switch of compat=paper, ``kwargs`` set module switches."""
     optimizer = optimizer or functools.partial(torch.optim.AdamW, lr=1e-3)
     if scheduler == "onecycle":
         scheduler = functools.partial(
             torch.optim.lr_scheduler.OneCycleLR, max_lr=1e-3, anneal_strategy="linear"
         )
-    # rand_flip off: the paper-mode gradient tests need identical gradients for identical batches.
-    sampler = functools.partial(DenseSampler, compat=compat, rand_flip=False)
+    sampler = functools.partial(DenseSampler, bev_flips=False)
     return BEVLitModule(
-        backbone=Backbone("resnet18", compat=compat),
+        backbone=Backbone("resnet18", **(PAPER_BACKBONE if paper else {})),
         sampler=sampler,
-        loss=BEVLoss(compat=compat),
+        loss=BEVLoss(**(PAPER_LOSS if paper else {})),
         optimizer=optimizer,
         scheduler=scheduler,
         grid=GRID,
-        compat=compat,
-        **kwargs,
+        **{**(PAPER_MODULE if paper else {}), **kwargs},
     )
 
 
@@ -106,9 +117,12 @@ def test_fit_logs_the_contract_keys_and_optimises_the_loss_weights(tmp_path: Pat
         assert float(w.detach()) != 0.0
 
 
-@pytest.mark.parametrize(("compat", "extra"), [("clean", 0), ("paper", 100)])
-def test_onecycle_length_comes_from_the_trainer(tmp_path: Path, compat: str, extra: int) -> None:
-    module = make_module(compat=compat)
+@pytest.mark.parametrize(
+    ("switches", "extra"), [({}, 0), ({"paper": True}, 100), ({"scheduler_extra_steps": 7}, 7)]
+)
+def test_onecycle_length_comes_from_the_trainer(tmp_path: Path, switches: dict, extra: int) -> None:
+    # docs/reference.md#quirk-onecycle-extra-steps
+    module = make_module(**switches)
     trainer = make_trainer(tmp_path, max_steps=3, limit_val_batches=0)
     trainer.fit(module, train_dataloaders=loader(8))
     scheduler = trainer.lr_scheduler_configs[0]
@@ -132,10 +146,10 @@ def test_no_scheduler_means_a_constant_lr(tmp_path: Path) -> None:
     assert trainer.lr_scheduler_configs == [] and trainer.optimizers[0].param_groups[0]["lr"] == 1e-3
 
 
-def _final_grad(tmp_path: Path, compat: str, max_steps: int, accumulate: int) -> torch.Tensor:
+def _final_grad(tmp_path: Path, switches: dict, max_steps: int, accumulate: int) -> torch.Tensor:
     torch.manual_seed(0)
     # lr 0: the weights never change, so every micro-batch of the same frames gives the same gradient g.
-    module = make_module(compat=compat, optimizer=functools.partial(torch.optim.SGD, lr=0.0), scheduler=None)
+    module = make_module(optimizer=functools.partial(torch.optim.SGD, lr=0.0), scheduler=None, **switches)
     same = DataLoader(RandomFrames(1), batch_size=1)
     frames = DataLoader(torch.utils.data.ConcatDataset([same.dataset] * 8), batch_size=1)
     trainer = make_trainer(
@@ -145,25 +159,39 @@ def _final_grad(tmp_path: Path, compat: str, max_steps: int, accumulate: int) ->
     return module.net.sampler.heads.heads["seg"][-1].bias.grad.clone()
 
 
-def test_paper_gradients_persist_across_steps(tmp_path: Path) -> None:
-    for compat in ("clean", "paper"):  # paper also normalises differently, so each mode has its own g
-        g = _final_grad(tmp_path, compat, max_steps=1, accumulate=1)
-        assert g.abs().sum() > 0
-        after_3 = _final_grad(tmp_path, compat, max_steps=3, accumulate=1)
-        if compat == "clean":
-            torch.testing.assert_close(after_3, g)  # zeroed before each step
-        else:
-            # Never zeroed: g + g + g (docs/reference.md#quirk-gradients-never-zeroed).
-            torch.testing.assert_close(after_3, 3 * g)
+# Each switch alone and the whole compat=paper set (which also normalises differently, so each set has its own g).
+@pytest.mark.parametrize(
+    ("switches", "factor"),
+    [({}, 1), ({"zero_grad": False}, 3), ({"divide_accumulated_loss": False}, 1), ({"paper": True}, 3)],
+)
+def test_never_zeroed_gradients_persist_across_steps(tmp_path: Path, switches: dict, factor: int) -> None:
+    g = _final_grad(tmp_path, switches, max_steps=1, accumulate=1)
+    assert g.abs().sum() > 0
+    after_3 = _final_grad(tmp_path, switches, max_steps=3, accumulate=1)
+    # zeroed before each step: g; never zeroed: g + g + g (docs/reference.md#quirk-gradients-never-zeroed)
+    torch.testing.assert_close(after_3, factor * g)
 
 
-def test_paper_accumulation_sums_instead_of_averaging(tmp_path: Path) -> None:
-    for compat in ("clean", "paper"):
-        g = _final_grad(tmp_path, compat, max_steps=1, accumulate=1)
-        accumulated = _final_grad(tmp_path, compat, max_steps=1, accumulate=2)
-        # clean: the mean of two equal micro-batch gradients; paper: their sum
-        # (docs/reference.md#quirk-accumulated-loss-not-divided)
-        torch.testing.assert_close(accumulated, g if compat == "clean" else 2 * g)
+@pytest.mark.parametrize(
+    ("switches", "factor"),
+    [({}, 1), ({"divide_accumulated_loss": False}, 2), ({"zero_grad": False}, 1), ({"paper": True}, 2)],
+)
+def test_undivided_accumulation_sums_instead_of_averaging(
+    tmp_path: Path, switches: dict, factor: int
+) -> None:
+    g = _final_grad(tmp_path, switches, max_steps=1, accumulate=1)
+    accumulated = _final_grad(tmp_path, switches, max_steps=1, accumulate=2)
+    # divided: the mean of two equal micro-batch gradients; undivided: their sum
+    # (docs/reference.md#quirk-accumulated-loss-not-divided)
+    torch.testing.assert_close(accumulated, factor * g)
+
+
+def test_double_counting_follows_its_switch_alone() -> None:
+    # docs/reference.md#quirk-last-batch-counted-twice
+    assert not make_module().val_iou.double_count_last
+    module = make_module(double_count_last_batch=True)
+    assert module.val_iou.double_count_last and module.test_iou.double_count_last
+    assert module.hparams.zero_grad and module.hparams.divide_accumulated_loss
 
 
 def test_targets_on_another_grid_are_refused(tmp_path: Path) -> None:
@@ -175,8 +203,8 @@ def test_targets_on_another_grid_are_refused(tmp_path: Path) -> None:
 
 
 def test_bad_arguments_are_refused() -> None:
-    with pytest.raises(ValueError, match="compat"):
-        make_module(compat="paperish")
+    with pytest.raises(TypeError, match="compat"):  # named switches only, no mode string
+        make_module(compat="paper")
     with pytest.raises(ValueError, match="scheduler_interval"):
         make_module(scheduler_interval="batch")
     with pytest.raises(ValueError, match="viz_every_n_val_steps"):
@@ -201,14 +229,15 @@ def test_validation_returns_pictures_every_n_steps(tmp_path: Path) -> None:
 
 def test_checkpoint_holds_the_run_config_and_loads_weights_only(tmp_path: Path) -> None:
     module = make_module()
-    module.run_config = {"model": {"compat": "clean"}, "seed": 0}
+    module.run_config = {"compat": {"name": "clean"}, "seed": 0}
     trainer = make_trainer(tmp_path, max_steps=1, limit_val_batches=0)
     trainer.fit(module, train_dataloaders=loader(2))
     path = tmp_path / "m.ckpt"
     trainer.save_checkpoint(path)
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     assert ckpt[CONFIG_KEY] == module.run_config
-    assert ckpt["hyper_parameters"]["compat"] == "clean"
+    hparams = ckpt["hyper_parameters"]
+    assert hparams["zero_grad"] is True and hparams["scheduler_extra_steps"] == 0 and "compat" not in hparams
     fresh = make_module()
     fresh.load_state_dict(ckpt["state_dict"])
     for (name, a), b in zip(module.state_dict().items(), fresh.state_dict().values()):
@@ -225,14 +254,14 @@ def test_channels_last_keeps_the_prediction(tmp_path: Path) -> None:
         torch.testing.assert_close(a(x)["seg"], b(x)["seg"], rtol=1e-4, atol=1e-4)
 
 
-def test_paper_checkpoints_keep_the_never_zeroed_gradients(tmp_path: Path) -> None:
-    module = make_module(compat="paper", scheduler=None)
+def test_never_zeroed_gradients_travel_in_checkpoints(tmp_path: Path) -> None:
+    module = make_module(zero_grad=False, scheduler=None)
     trainer = make_trainer(tmp_path, max_steps=1, limit_val_batches=0)
     trainer.fit(module, train_dataloaders=loader(2))
     path = tmp_path / "paper.ckpt"
     trainer.save_checkpoint(path)
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    resumed = make_module(compat="paper", scheduler=None)
+    resumed = make_module(zero_grad=False, scheduler=None)
     resumed.load_state_dict(ckpt["state_dict"])
     resumed.on_load_checkpoint(ckpt)
     resumed.on_train_start()  # where a resumed fit puts them back, after Lightning's zero_grad

@@ -1,4 +1,4 @@
-"""Tests for bev360.losses: each term against independent formulas, weighting, masking and compat modes."""
+"""Tests for bev360.losses: each term against independent formulas, weighting, masking and its switch."""
 
 from __future__ import annotations
 
@@ -228,15 +228,15 @@ def test_bevloss_focal_gamma_zero_equals_bce() -> None:
     assert focal0["loss"].item() == pytest.approx(bce["loss"].item(), rel=1e-6)
 
 
-def test_bevloss_dense_mask_clean_equals_paper() -> None:
+def test_bevloss_dense_mask_masked_equals_unmasked() -> None:
     outputs, batch = _batch(seed=5)
-    clean = BEVLoss(compat="clean")(outputs, batch)
-    paper = BEVLoss(compat="paper")(outputs, batch)
+    masked = BEVLoss(mask_loss_to_sampled_cells=True)(outputs, batch)
+    unmasked = BEVLoss(mask_loss_to_sampled_cells=False)(outputs, batch)
     for key in ("loss", "loss_seg", "loss_center", "loss_offset"):
-        assert clean[key].item() == pytest.approx(paper[key].item(), rel=1e-5)
+        assert masked[key].item() == pytest.approx(unmasked[key].item(), rel=1e-5)
 
 
-def test_bevloss_partial_mask_clean_ignores_unsampled_cells() -> None:
+def test_bevloss_partial_mask_ignores_unsampled_cells() -> None:
     outputs, batch = _batch(seed=6)
     mask = torch.zeros_like(outputs["mask"])
     mask[:, :, :6] = True  # only the front half was sampled
@@ -247,8 +247,8 @@ def test_bevloss_partial_mask_clean_ignores_unsampled_cells() -> None:
     changed["center"][unsampled] = 0.9
     changed["offset"][unsampled.expand_as(changed["offset"])] = -30.0
 
-    clean = BEVLoss(compat="clean")
-    paper = BEVLoss(compat="paper")
+    clean = BEVLoss(mask_loss_to_sampled_cells=True)
+    paper = BEVLoss(mask_loss_to_sampled_cells=False)
     a, b = clean(outputs, batch), clean(changed, batch)
     for key in ("loss", "loss_seg", "loss_center", "loss_offset"):
         assert a[key].item() == pytest.approx(b[key].item(), rel=1e-6)
@@ -264,11 +264,11 @@ def test_bevloss_partial_mask_clean_ignores_unsampled_cells() -> None:
     assert torch.all(seg.grad[unsampled] == 0) and torch.any(seg.grad[mask] != 0)
 
 
-def test_bevloss_explicit_mask_applies_in_paper_mode() -> None:
+def test_bevloss_explicit_mask_applies_without_sampled_cell_masking() -> None:
     outputs, batch = _batch(seed=7)
     valid = torch.zeros_like(outputs["mask"])
     valid[..., :4] = True
-    out = BEVLoss(compat="paper")(outputs, batch, mask=valid)
+    out = BEVLoss(mask_loss_to_sampled_cells=False)(outputs, batch, mask=valid)
     expected = focal_loss(outputs["seg"], batch["bev_seg"], mask=valid)
     assert out["loss_seg"].item() == pytest.approx(expected.item(), rel=1e-6)
 
@@ -284,8 +284,8 @@ def test_bevloss_without_mask_output_is_dense() -> None:
 def test_bevloss_rejects_bad_config() -> None:
     with pytest.raises(ValueError, match=r"'bce', 'focal'"):
         BEVLoss(seg="dice")
-    with pytest.raises(ValueError, match="clean"):
-        BEVLoss(compat="legacy")
+    with pytest.raises(TypeError, match="compat"):  # named switches only, no mode string
+        BEVLoss(compat="paper")
     with pytest.raises(ValueError, match="gamma"):
         BEVLoss(gamma=-1)
 
@@ -304,9 +304,10 @@ def test_bevloss_rejects_bad_inputs() -> None:
 
 
 def test_bevloss_from_hydra_node() -> None:
-    cfg = {"_target_": "bev360.losses.BEVLoss", "seg": "focal", "gamma": 0, "alpha": 1.0, "compat": "paper"}
+    cfg = {"_target_": "bev360.losses.BEVLoss", "seg": "focal", "gamma": 0, "alpha": 1.0}
+    cfg["mask_loss_to_sampled_cells"] = False
     loss_fn = instantiate(cfg)
-    assert isinstance(loss_fn, BEVLoss) and loss_fn.gamma == 0.0 and loss_fn.compat == "paper"
+    assert isinstance(loss_fn, BEVLoss) and loss_fn.gamma == 0.0 and not loss_fn.mask_loss_to_sampled_cells
     outputs, batch = _batch(seed=9)
     expected = F.binary_cross_entropy_with_logits(outputs["seg"], batch["bev_seg"])
     assert loss_fn(outputs, batch)["loss_seg"].item() == pytest.approx(expected.item(), rel=1e-6)

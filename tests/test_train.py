@@ -59,6 +59,7 @@ def test_smoke_run_trains_validates_tests_and_writes_metrics(
     assert summary["sampler"] == sampler and summary["backbone"] == "resnet18" and summary["seed"] == 0
     assert summary["steps"] == 2  # debug=smoke: two training batches
     assert summary["loss"] == "focal" and summary["gamma"] == 2.0
+    assert summary["compat"] == cfg.compat.name == "clean"  # the label comes from the config
     for r in (100, 50, 20):
         assert 0.0 <= summary[f"iou_{r}"] <= 1.0
         assert summary[f"iou_{r}"] == pytest.approx(metrics[f"test/iou_{r}"])

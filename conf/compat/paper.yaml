@@ -1,16 +1,27 @@
 # @package _global_
-# Reproduces the reference's quirks that move its published numbers (docs/reference.md#reference-quirks).
-# Each part reads `compat.name`:
-#   BEVLitModule  never zeroes gradients (clipped grads persist and accumulate,
-#                 #quirk-gradients-never-zeroed), does not divide the accumulated loss by
-#                 accumulate_grad_batches (#quirk-accumulated-loss-not-divided), OneCycle total = steps + 100
-#                 (#quirk-onecycle-extra-steps), RangeIoU counts the last batch twice
-#                 (#quirk-last-batch-counted-twice)
-#   BEVLoss       coarse/fine losses over every cell, not only the sampled ones
-#                 (#quirk-unmasked-coarse-fine-loss)
-#   samplers      raw-metre coordinate embedding (#quirk-raw-metre-embedding), the dense model's flips
-#                 (#quirk-flips-active-at-eval)
-#   Backbone      no ImageNet normalisation (EfficientNet: x − 0.5, ResNet: dataset statistics)
-#                 (#quirk-no-imagenet-normalisation)
+# The reference's quirks that move its published numbers, each switch turned on. The switches, their parts and
+# their clean values: conf/compat/clean.yaml; the quirks: docs/reference.md#reference-quirks.
 compat:
   name: paper
+  # clipped gradients persist and add up across steps (#quirk-gradients-never-zeroed)
+  zero_grad: false
+  # micro-batch gradients summed, not averaged (#quirk-accumulated-loss-not-divided)
+  divide_accumulated_loss: false
+  # OneCycle total = optimizer steps + 100 (#quirk-onecycle-extra-steps)
+  scheduler_extra_steps: 100
+  # the last evaluation batch counted twice (#quirk-last-batch-counted-twice)
+  double_count_last_batch: true
+  # coarse/fine losses over every cell of the densified outputs (#quirk-unmasked-coarse-fine-loss)
+  mask_loss_to_sampled_cells: false
+  # the dense model's random image and BEV flips, also at eval (#quirk-flips-active-at-eval)
+  bev_flips: true
+  # one coarse pillar permutation shared by the batch (#quirk-shared-coarse-permutation)
+  shared_coarse_permutation: true
+  # fine pillars truncated in lattice raster order (#quirk-fine-truncation-in-raster-order)
+  fine_order: raster
+  # Fourier embedding of raw metres, z down (#quirk-raw-metre-embedding)
+  embedding_coords: raw_metres
+  # ResNets: the dataset's mean/std; EfficientNets: x − 0.5 (#quirk-no-imagenet-normalisation)
+  normalize: reference
+  # EfficientNet BatchNorm momentum 0.01 / eps 1e-3 (#quirk-efficientnet-batchnorm-settings)
+  reference_batchnorm: true

@@ -6,4 +6,5 @@ gamma: 0.0
 alpha: 1.0
 learned_weights: true
 seg_scale: 10.0
-compat: ${compat.name}
+# Compat switch: false = losses over every cell, as the reference (docs/reference.md#quirk-unmasked-coarse-fine-loss).
+mask_loss_to_sampled_cells: ${compat.mask_loss_to_sampled_cells}

@@ -1,14 +1,18 @@
 # BEVLitModule: BEVNet (backbone + neck + sampler) trained with BEVLoss; the parts come from the
 # `backbone`, `sampler`, `neck` and `loss` groups, which fill model.backbone / model.sampler / ... .
 _target_: bev360.lit_module.BEVLitModule
-compat: ${compat.name}
+# Compat switches (docs/reference.md#reference-quirks): #quirk-gradients-never-zeroed,
+# #quirk-accumulated-loss-not-divided, #quirk-last-batch-counted-twice and, below, #quirk-onecycle-extra-steps.
+zero_grad: ${compat.zero_grad}
+divide_accumulated_loss: ${compat.divide_accumulated_loss}
+double_count_last_batch: ${compat.double_count_last_batch}
 ranges_m: [100, 50, 20]
 # every N-th validation step renders a BEV picture (0: never)
 viz_every_n_val_steps: 50
 channels_last: true
 scheduler_interval: step
-# OneCycle total = estimated optimizer steps + this (null: 100 under compat paper, as the reference; else 0)
-scheduler_extra_steps: null
+# OneCycle total = estimated optimizer steps + this (the reference: 100)
+scheduler_extra_steps: ${compat.scheduler_extra_steps}
 grid: ${grid}
 # The sampler's lattice: `grid` coarsened by this whole factor (its outputs are upsampled back to `grid`, where
 # targets and IoUs live); relative, so it holds on any grid, e.g. the smaller one of `debug=smoke`.

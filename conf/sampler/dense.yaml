@@ -3,4 +3,5 @@
 # in_channels, grid and camera.
 _target_: bev360.models.samplers.DenseSampler
 _partial_: true
-compat: ${compat.name}
+# Compat switch: random image and BEV flips, also at eval (docs/reference.md#quirk-flips-active-at-eval).
+bev_flips: ${compat.bev_flips}

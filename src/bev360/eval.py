@@ -112,6 +112,8 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
 
     stored = checkpoint.get(CONFIG_KEY) or {}
     choices = stored.get(CHOICES_KEY) or {}
+    # The label of the run that trained the weights: eval.yaml's own `compat` builds nothing when a config is stored.
+    compat_name = (stored.get("compat") or {}).get("name") if stored else OmegaConf.select(cfg, "compat.name")
     output_dir = str(cfg.paths.output_dir)
     record = RunRecord(
         task_name=cfg.get("task_name"),
@@ -123,7 +125,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         eff_score=test.get("test/eff_score"),
         test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
         experiment=choices.get("experiment"),
-        **model_fields(model, choices),
+        **model_fields(model, choices, compat_name),
         neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         seed=seed,
         train_seed=stored.get("seed"),

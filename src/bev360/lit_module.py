@@ -1,8 +1,8 @@
 """BEVLitModule: trains and evaluates a BEVNet with BEVLoss and RangeIoU under Lightning.
 
-Facts: docs/reference.md (#training-hyper-parameters: optimisation; #quirk-gradients-never-zeroed and
-#quirk-accumulated-loss-not-divided: the reference never zeroes gradients and does not divide accumulated
-losses; #optimizer-and-scheduler-partials; #range-iou-wiring).
+Facts: docs/reference.md (#training-hyper-parameters: optimisation; #quirk-gradients-never-zeroed,
+#quirk-accumulated-loss-not-divided, #quirk-onecycle-extra-steps and #quirk-last-batch-counted-twice: the
+reference quirks this module switches; #optimizer-and-scheduler-partials; #range-iou-wiring).
 """
 
 from __future__ import annotations
@@ -22,13 +22,9 @@ from bev360.geometry import REFERENCE_RANGES_M, BEVGrid, DualFisheyeCamera
 from bev360.metrics import RangeIoU, count_parameters, eff_score
 from bev360.models.net import BEVNet
 
-COMPAT_MODES = ("clean", "paper")
 #: Config key whose checkpoint entry holds the resolved run config (a plain dict).
 CONFIG_KEY = "bev360_config"
 _PERSISTENT_GRADS_KEY = "bev360_persistent_grads"
-#: The reference adds these steps to the OneCycle length (total 4,100 for 4,000 iterations,
-#: docs/reference.md#quirk-onecycle-extra-steps).
-PAPER_SCHEDULER_EXTRA_STEPS = 100
 
 
 class BEVLitModule(L.LightningModule):
@@ -43,14 +39,19 @@ class BEVLitModule(L.LightningModule):
             or None.
         grid, camera: the BEV grid of targets and metrics, and the camera (defaults: the reference ones).
         neck: neck partial, or None for the sampler's default neck.
-        compat: "clean" or "paper" (never-zeroed gradients, no division of accumulated losses, OneCycle + 100
-            steps, double-counted last IoU batch).
+        zero_grad: zero gradients before each accumulation window; False keeps them, as the reference
+            (docs/reference.md#quirk-gradients-never-zeroed; the kept gradients travel in checkpoints).
+        divide_accumulated_loss: Lightning's division of the loss by ``accumulate_grad_batches``; False sums the
+            micro-batch gradients, as the reference (#quirk-accumulated-loss-not-divided).
+        double_count_last_batch: RangeIoU counts the last evaluation batch twice, as the reference
+            (#quirk-last-batch-counted-twice).
         ranges_m: square sides in metres of the IoU crops.
         viz_every_n_val_steps: every N-th validation step returns a BEV picture for ``BEVPictureLogger``
             (0: never); counted over all validation steps of the run.
         channels_last: NHWC memory format for the network and its input (faster convolutions on CPU and GPU).
         scheduler_interval: "step" or "epoch".
-        scheduler_extra_steps: added to the derived OneCycle ``total_steps``; None → 100 under "paper", else 0.
+        scheduler_extra_steps: added to the derived OneCycle ``total_steps`` (the reference: 100,
+            #quirk-onecycle-extra-steps).
         lattice_stride: the sampler works on ``grid`` coarsened by this whole factor (``BEVGrid.coarsened``); its
             outputs are upsampled back to ``grid``, so targets and IoUs stay on ``grid``. 1 → ``grid`` itself.
             Relative to ``grid``, so it holds for any grid (e.g. the smaller one of ``debug=smoke``).
@@ -67,20 +68,18 @@ class BEVLitModule(L.LightningModule):
         grid: BEVGrid | None = None,
         camera: DualFisheyeCamera | None = None,
         neck: Callable[..., nn.Module] | None = None,
-        compat: str = "clean",
+        zero_grad: bool = True,
+        divide_accumulated_loss: bool = True,
+        double_count_last_batch: bool = False,
         ranges_m: Sequence[float] = REFERENCE_RANGES_M,
         viz_every_n_val_steps: int = 50,
         channels_last: bool = True,
         scheduler_interval: str = "step",
-        scheduler_extra_steps: int | None = None,
+        scheduler_extra_steps: int = 0,
         lattice_stride: int = 1,
         lattice_heights: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
-        if compat not in COMPAT_MODES:
-            raise ValueError(
-                f"BEVLitModule compat={compat!r} is unknown; set compat.name to one of {COMPAT_MODES}"
-            )
         if scheduler_interval not in ("step", "epoch"):
             raise ValueError(
                 f"BEVLitModule scheduler_interval={scheduler_interval!r}: set model.scheduler_interval to step or epoch"
@@ -100,16 +99,17 @@ class BEVLitModule(L.LightningModule):
         # Only plain values: checkpoints then load with torch.load(weights_only=True).
         self.save_hyperparameters(
             {
-                "compat": compat,
+                "zero_grad": bool(zero_grad),
+                "divide_accumulated_loss": bool(divide_accumulated_loss),
+                "double_count_last_batch": bool(double_count_last_batch),
                 "ranges_m": list(ranges),
                 "viz_every_n_val_steps": int(viz_every_n_val_steps),
                 "channels_last": bool(channels_last),
                 "scheduler_interval": scheduler_interval,
-                "scheduler_extra_steps": scheduler_extra_steps,
+                "scheduler_extra_steps": int(scheduler_extra_steps),
             },
             logger=False,
         )
-        self.compat = compat
         self.grid = grid
         self.net = BEVNet(
             backbone=backbone, sampler=sampler, neck=neck, grid=lattice, camera=camera, out_grid=grid
@@ -119,9 +119,9 @@ class BEVLitModule(L.LightningModule):
         self.loss = loss
         self._optimizer_factory = optimizer
         self._scheduler_factory = scheduler
-        paper = compat == "paper"
-        self.val_iou = RangeIoU(ranges, grid=grid, double_count_last=paper)
-        self.test_iou = RangeIoU(ranges, grid=grid, double_count_last=paper)
+        double = bool(double_count_last_batch)
+        self.val_iou = RangeIoU(ranges, grid=grid, double_count_last=double)
+        self.test_iou = RangeIoU(ranges, grid=grid, double_count_last=double)
         self.iou_names = self.val_iou.names
         # Persistent, so bests survive a resume; -1 means "no validation epoch yet".
         self.register_buffer("val_best", torch.full((len(ranges),), -1.0))
@@ -199,15 +199,15 @@ class BEVLitModule(L.LightningModule):
                 self.log(f"train/{key}", losses[key], batch_size=bs)
         loss = losses["loss"]
         accumulate = self.trainer.accumulate_grad_batches if self._trainer is not None else 1
-        if self.compat == "paper" and accumulate > 1:
+        if not self.hparams.divide_accumulated_loss and accumulate > 1:
             # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients
             # (docs/reference.md#quirk-accumulated-loss-not-divided).
             loss = loss * accumulate
         return loss
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer: torch.optim.Optimizer) -> None:
-        """Zero gradients before each accumulation window, except under compat "paper"."""
-        if self.compat == "paper":
+        """Zero gradients before each accumulation window, unless ``zero_grad`` is False."""
+        if not self.hparams.zero_grad:
             # The reference never zeroes: clipped gradients persist and add up across steps
             # (docs/reference.md#quirk-gradients-never-zeroed).
             return
@@ -284,8 +284,6 @@ class BEVLitModule(L.LightningModule):
         kwargs: dict[str, Any] = {}
         if _needs_total_steps(self._scheduler_factory):
             extra = self.hparams.scheduler_extra_steps
-            if extra is None:
-                extra = PAPER_SCHEDULER_EXTRA_STEPS if self.compat == "paper" else 0
             steps = self.trainer.estimated_stepping_batches
             if not (isinstance(steps, int) or float(steps).is_integer()) or steps <= 0:
                 raise ValueError(
@@ -312,9 +310,9 @@ class BEVLitModule(L.LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Store the resolved run config (plain dict) and, under "paper", the persisting gradients."""
+        """Store the resolved run config (plain dict) and, without ``zero_grad``, the persisting gradients."""
         checkpoint[CONFIG_KEY] = self.run_config
-        if self.compat == "paper":
+        if not self.hparams.zero_grad:
             checkpoint[_PERSISTENT_GRADS_KEY] = {
                 name: p.grad.detach().clone() for name, p in self.named_parameters() if p.grad is not None
             }
@@ -326,7 +324,7 @@ class BEVLitModule(L.LightningModule):
         self._pending_grads = checkpoint.get(_PERSISTENT_GRADS_KEY)
 
     def on_train_start(self) -> None:
-        """Restore never-zeroed gradients of a resumed "paper" run (Lightning clears them before fitting)."""
+        """Restore never-zeroed gradients of a resumed ``zero_grad=False`` run (Lightning clears them before fitting)."""
         if self._pending_grads:
             params = dict(self.named_parameters())
             for name, grad in self._pending_grads.items():

@@ -15,8 +15,6 @@ from torch import Tensor, nn
 
 #: Denominator guard of the reference's masked means (docs/reference.md#centerness-loss, #offset-loss).
 MASKED_MEAN_EPS = 1e-6
-#: Compatibility modes shared with the rest of the platform (``compat.name`` in the config).
-COMPAT_MODES = ("clean", "paper")
 _REDUCTIONS = ("mean", "sum", "none")
 
 
@@ -171,10 +169,10 @@ class BEVLoss(nn.Module):
     parameters ``w_s, w_c, w_o`` initialised to 0 (they belong in the optimiser). With ``learned_weights=False``
     the weights are fixed: ``L = seg_scale·SEG + L_ctr + L_off`` and the module has no parameters.
 
-    ``compat="clean"`` restricts every term to the cells where ``outputs["mask"]`` is True (coarse/fine
-    training predicts only sampled pillars); ``compat="paper"`` ignores that mask, as the reference did on its
-    densified outputs (#quirk-unmasked-coarse-fine-loss). An explicit ``mask`` argument to ``forward`` (e.g. a
-    visibility mask) applies in both modes.
+    ``mask_loss_to_sampled_cells=True`` restricts every term to the cells where ``outputs["mask"]`` is True
+    (coarse/fine training predicts only sampled pillars); False ignores that mask, as the reference did on its
+    densified outputs (docs/reference.md#quirk-unmasked-coarse-fine-loss). An explicit ``mask`` argument to
+    ``forward`` (e.g. a visibility mask) applies either way.
     """
 
     def __init__(
@@ -184,14 +182,12 @@ class BEVLoss(nn.Module):
         alpha: float = 1.0,
         learned_weights: bool = True,
         seg_scale: float = 10.0,
-        compat: str = "clean",
+        mask_loss_to_sampled_cells: bool = True,
         pos_weight: float | None = None,
     ) -> None:
         super().__init__()
         if seg not in SEG_LOSSES:
             raise ValueError(f"BEVLoss: unknown seg loss {seg!r}; valid choices are {sorted(SEG_LOSSES)}")
-        if compat not in COMPAT_MODES:
-            raise ValueError(f"BEVLoss: unknown compat {compat!r}; valid choices are {list(COMPAT_MODES)}")
         _check_gamma_alpha(gamma, alpha)
         if not (math.isfinite(float(seg_scale)) and seg_scale > 0):
             raise ValueError(f"BEVLoss: seg_scale must be a finite number > 0, got {seg_scale}")
@@ -200,7 +196,7 @@ class BEVLoss(nn.Module):
         self.alpha = float(alpha)
         self.learned_weights = bool(learned_weights)
         self.seg_scale = float(seg_scale)
-        self.compat = compat
+        self.mask_loss_to_sampled_cells = bool(mask_loss_to_sampled_cells)
         self.pos_weight = pos_weight
         self._seg_fn = SEG_LOSSES[seg]
         for name in ("w_s", "w_c", "w_o"):
@@ -213,12 +209,12 @@ class BEVLoss(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"seg={self.seg!r}, gamma={self.gamma}, alpha={self.alpha}, learned_weights={self.learned_weights}, "
-            f"seg_scale={self.seg_scale}, compat={self.compat!r}"
+            f"seg_scale={self.seg_scale}, mask_loss_to_sampled_cells={self.mask_loss_to_sampled_cells}"
         )
 
     def _loss_mask(self, outputs: Mapping[str, Tensor], mask: Tensor | None) -> Tensor | None:
         """Cells every term is restricted to, or None for all cells."""
-        pred_mask = outputs.get("mask") if self.compat == "clean" else None
+        pred_mask = outputs.get("mask") if self.mask_loss_to_sampled_cells else None
         if pred_mask is None:
             return mask
         if mask is None:

@@ -221,10 +221,11 @@ def float_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     return {k: v for k, v in ((k, to_float(v)) for k, v in metrics.items()) if v is not None}
 
 
-def model_fields(model: Any, choices: Mapping[str, str]) -> dict[str, Any]:
-    """The parts of a BEVLitModule a run summary names: sampler, backbone, loss, γ and compat mode.
+def model_fields(model: Any, choices: Mapping[str, str], compat: str | None) -> dict[str, Any]:
+    """The parts of a BEVLitModule a run summary names: sampler, backbone, loss, γ and compat label.
 
     Group options chosen on the command line (``choices``) win; otherwise the names come from the modules.
+    ``compat`` is the run config's ``compat.name``: the modules hold only the switches, not the label.
     """
     net = getattr(model, "net", None)
     loss = getattr(model, "loss", None)
@@ -233,7 +234,7 @@ def model_fields(model: Any, choices: Mapping[str, str]) -> dict[str, Any]:
         "backbone": choices.get("backbone") or getattr(getattr(net, "backbone", None), "name", None),
         "loss": getattr(loss, "seg", None),
         "gamma": getattr(loss, "gamma", None),
-        "compat": getattr(model, "compat", None),
+        "compat": compat,
     }
 
 

@@ -12,7 +12,7 @@ import hydra
 import lightning as L
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
 from bev360.record import HEADLINE_FIELDS, RunRecord
@@ -163,7 +163,7 @@ def run_summary(
         eff_score=source.get(f"{stage}/eff_score"),
         val={k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
         test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
-        **model_fields(model, choices),
+        **model_fields(model, choices, OmegaConf.select(cfg, "compat.name")),
         neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         seed=cfg.get("seed"),
         steps=int(trainer.global_step),

@@ -61,20 +61,29 @@ def test_efficientnet_drop_path_linear_over_kept_blocks() -> None:
     assert blocks[11].drop_path.drop_prob == pytest.approx(0.2 * 11 / 22)
 
 
-def test_efficientnet_batchnorm_follows_compat() -> None:
-    paper = Backbone("efficientnet_b0", compat="paper")
-    clean = Backbone("efficientnet_b0", compat="clean")
-    assert (paper.body.bn1.eps, paper.body.bn1.momentum) == (1e-3, 0.01)
-    assert (clean.body.bn1.eps, clean.body.bn1.momentum) == (1e-5, 0.1)
+def test_efficientnet_batchnorm_follows_its_switch() -> None:
+    # docs/reference.md#quirk-efficientnet-batchnorm-settings
+    reference = Backbone("efficientnet_b0", reference_batchnorm=True)
+    timm_bn = Backbone("efficientnet_b0")
+    assert (reference.body.bn1.eps, reference.body.bn1.momentum) == (1e-3, 0.01)
+    assert (timm_bn.body.bn1.eps, timm_bn.body.bn1.momentum) == (1e-5, 0.1)
+    # the switch alone: normalisation stays ImageNet's
+    assert reference.normalize == timm_bn.normalize == "imagenet"
+    resnet = Backbone("resnet18", reference_batchnorm=True)  # no effect on ResNets
+    assert (resnet.body.bn1.eps, resnet.body.bn1.momentum) == (1e-5, 0.1)
 
 
-def test_auto_normalisation_per_compat_and_family() -> None:
-    assert resolve_normalize("resnet101", "auto", "clean") == "imagenet"
-    assert resolve_normalize("resnet101", "auto", "paper") == "dur360bev"
-    assert resolve_normalize("efficientnet_b4", "auto", "paper") == "center"
-    assert resolve_normalize("efficientnet_b4", "center", "clean") == "center"
+def test_reference_normalisation_per_family() -> None:
+    # docs/reference.md#quirk-no-imagenet-normalisation
+    assert resolve_normalize("resnet101", "imagenet") == "imagenet"
+    assert resolve_normalize("resnet101", "reference") == "dur360bev"
+    assert resolve_normalize("efficientnet_b4", "reference") == "center"
+    assert resolve_normalize("efficientnet_b4", "center") == "center"
+    assert Backbone("resnet18").normalize == "imagenet"  # the clean default
+    effnet = Backbone("efficientnet_b0", normalize="reference")
+    assert effnet.normalize == "center" and effnet.body.bn1.momentum == 0.1  # the BatchNorm switch stays off
     with pytest.raises(ValueError, match="normalize"):
-        resolve_normalize("resnet18", "zscore", "clean")
+        resolve_normalize("resnet18", "zscore")
 
 
 @pytest.mark.parametrize(
@@ -125,8 +134,8 @@ def test_local_weights_bad_file_and_bad_shapes(tmp_path) -> None:
 def test_bad_names_and_inputs() -> None:
     with pytest.raises(ValueError, match="resnet50"):
         Backbone("resnet50")
-    with pytest.raises(ValueError, match="compat"):
-        Backbone("resnet18", compat="legacy")
+    with pytest.raises(TypeError, match="compat"):  # named switches only, no mode string
+        Backbone("resnet18", compat="paper")
     bb = Backbone("resnet18")
     with pytest.raises(ValueError, match="divisible by 16"):
         bb(torch.rand(1, 3, 40, 64))

@@ -21,6 +21,8 @@ from bev360.models.sparse import DEBUG_CHECKS_ENV, SparseBatchNorm, SparseLayout
 GRID = BEVGrid(rows=40, cols=40, resolution=2.5)
 CAMERA = DualFisheyeCamera()
 SMALL = dict(n_coarse=100, n_anchor=4, n_fine=100, fine_window=9)
+#: The three switches conf/compat/paper.yaml sets for this sampler (docs/reference.md#reference-quirks).
+PAPER = dict(shared_coarse_permutation=True, fine_order="raster", embedding_coords="raw_metres")
 FEAT_HW = (16, 32)
 
 
@@ -132,9 +134,9 @@ def sampler_dense_reference(s: CoarseFineSampler, feats: torch.Tensor, coords: t
 
 
 # ---------------------------------------------------------------------- shapes, gradients, params
-@pytest.mark.parametrize("compat", ["clean", "paper"])
-def test_output_shapes_train_and_eval(compat):
-    s = make_sampler(compat=compat)
+@pytest.mark.parametrize("switches", [{}, PAPER], ids=["clean", "paper"])
+def test_output_shapes_train_and_eval(switches):
+    s = make_sampler(**switches)
     feats = torch.randn(2, 128, *FEAT_HW)
     out = s(feats)
     assert out["seg"].shape == (2, 1, 40, 40) and out["center"].shape == (2, 1, 40, 40)
@@ -238,8 +240,8 @@ def test_eval_path_equals_dense_reimplementation(conv_mode):
         torch.testing.assert_close(out[k], ref[k], rtol=1e-4, atol=1e-4)
 
 
-def test_paper_embedding_uses_raw_metres_z_down_and_aliases():
-    s = make_sampler(compat="paper")
+def test_raw_metre_embedding_uses_z_down_and_aliases():
+    s = make_sampler(embedding_coords="raw_metres")
     lat = GRID.lattice(torch.float64)
     raw = torch.stack((lat[..., 0], lat[..., 1], -lat[..., 2]), dim=-1)
     torch.testing.assert_close(s.embed_coords, raw.reshape(-1, GRID.num_heights, 3).float())
@@ -248,7 +250,7 @@ def test_paper_embedding_uses_raw_metres_z_down_and_aliases():
     )
     # Reference grid (0.5 m cells): x gives 2 distinct codes, z gives 4
     # (docs/reference.md#quirk-raw-metre-embedding).
-    big = CoarseFineSampler(128, BEVGrid(), CAMERA, compat="paper", embed=True)
+    big = CoarseFineSampler(128, BEVGrid(), CAMERA, **PAPER, embed=True)
     enc = big.embedding.encode(big.embed_coords[:, :, :1]).round(decimals=5)
     assert len(torch.unique(enc[..., :16].reshape(-1, 16), dim=0)) == 2
     zenc = big.embedding.encode(big.embed_coords[:1, :, 2:3].expand(-1, -1, 3)).round(decimals=5)
@@ -423,18 +425,16 @@ def test_host_read_counter_sees_every_kind_of_read(monkeypatch):
     }  # fmt: skip
 
 
-@pytest.mark.parametrize(
-    ("compat", "conv_mode"), [("clean", "auto"), ("paper", "gather"), ("clean", "dense")]
-)
-def test_training_forward_reads_the_device_only_for_pooled_layouts(monkeypatch, compat, conv_mode):
+@pytest.mark.parametrize(("switches", "conv_mode"), [({}, "auto"), (PAPER, "gather"), ({}, "dense")])
+def test_training_forward_reads_the_device_only_for_pooled_layouts(monkeypatch, switches, conv_mode):
     monkeypatch.delenv(DEBUG_CHECKS_ENV, raising=False)
-    s = make_sampler(compat=compat, conv_mode=conv_mode)
+    s = make_sampler(**switches, conv_mode=conv_mode)
     feats = torch.randn(2, 128, *FEAT_HW)
     with count_host_reads(monkeypatch) as counts:
         s(feats)
     # Three data-dependent pooled layouts per pass (coarse and fine): their site counts must come to the host.
     assert counts == {"nonzero": 6}
-    s_coarse = make_sampler(compat=compat, conv_mode=conv_mode, n_fine=0)
+    s_coarse = make_sampler(**switches, conv_mode=conv_mode, n_fine=0)
     with count_host_reads(monkeypatch) as counts:
         s_coarse(feats)
     assert counts == {"nonzero": 3}
@@ -465,9 +465,10 @@ def test_debug_checks_flag_turns_the_data_checks_back_on(monkeypatch):
 
 
 # ---------------------------------------------------------------------- selection
-def test_coarse_selection_per_sample_in_clean_shared_in_paper():
-    for compat, shared in (("clean", False), ("paper", True)):
-        s = make_sampler(compat=compat)
+def test_coarse_selection_per_sample_unless_shared():
+    # docs/reference.md#quirk-shared-coarse-permutation
+    for switches, shared in (({}, False), ({"shared_coarse_permutation": True}, True), (PAPER, True)):
+        s = make_sampler(**switches)
         idx = s.coarse_indices(3, torch.device("cpu"))
         assert idx.shape == (3, 100)
         for row in idx:
@@ -496,7 +497,7 @@ def test_fine_selection_covers_planted_high_score_windows():
             assert _window(r, c) <= chosen
 
 
-def test_fine_selection_truncates_by_score_in_clean_mode():
+def test_fine_selection_truncates_by_score_by_default():
     s = make_sampler(n_coarse=400, n_anchor=3, n_fine=150)
     score = torch.zeros(1, 1, 40, 40)
     score[0, 0, 30, 30], score[0, 0, 10, 10], score[0, 0, 20, 25] = 0.9, 0.8, 0.7
@@ -527,8 +528,9 @@ def _paper_fine_reference(
 
 
 @pytest.mark.parametrize("n_fine", [60, 600])
-def test_paper_fine_selection_matches_raster_loop(n_fine):
-    s = make_sampler(compat="paper", n_coarse=400, n_anchor=8, n_fine=n_fine)
+def test_raster_fine_selection_matches_raster_loop(n_fine):
+    # docs/reference.md#quirk-fine-truncation-in-raster-order
+    s = make_sampler(fine_order="raster", n_coarse=400, n_anchor=8, n_fine=n_fine)
     g = torch.Generator().manual_seed(3)
     score = torch.rand(3, 1, 40, 40, generator=g) * (torch.rand(3, 1, 40, 40, generator=g) < 0.25)
     sel = s.select_fine(score)
@@ -600,8 +602,12 @@ def test_eval_with_grad_enabled_trains_the_embedding():
 
 # ---------------------------------------------------------------------- bad input
 def test_bad_arguments_and_inputs_raise_clear_errors():
-    with pytest.raises(ValueError, match="compat"):
-        make_sampler(compat="legacy")
+    with pytest.raises(TypeError, match="compat"):  # named switches only, no mode string
+        make_sampler(compat="paper")
+    with pytest.raises(ValueError, match="fine_order"):
+        make_sampler(fine_order="lattice")
+    with pytest.raises(ValueError, match="embedding_coords"):
+        make_sampler(embedding_coords="metres")
     with pytest.raises(ValueError, match="n_anchor"):
         make_sampler(n_coarse=10, n_anchor=20)
     with pytest.raises(ValueError, match="n_coarse"):

@@ -103,8 +103,8 @@ def test_default_neck_and_bad_features() -> None:
     sampler = DenseSampler(16, SMALL, DualFisheyeCamera())
     with pytest.raises(ValueError, match="16-channel"):
         sampler(torch.randn(1, 8, 8, 16))
-    with pytest.raises(ValueError, match="compat"):
-        DenseSampler(16, SMALL, DualFisheyeCamera(), compat="legacy")
+    with pytest.raises(TypeError, match="compat"):  # named switches only, no mode string
+        DenseSampler(16, SMALL, DualFisheyeCamera(), compat="paper")
 
 
 def test_bf16_autocast_forward_on_cpu() -> None:
@@ -129,14 +129,15 @@ def test_flip_is_an_involution_per_sample() -> None:
     torch.testing.assert_close(_flip_bev(y, cols, rows), x)
 
 
-def test_paper_flips_are_random_at_eval_and_undone_before_heads(monkeypatch) -> None:
+def test_bev_flips_are_random_at_eval_and_undone_before_heads(monkeypatch) -> None:
+    # docs/reference.md#quirk-flips-active-at-eval
     torch.manual_seed(0)
     camera = DualFisheyeCamera()
     tiny = BEVGrid(rows=16, cols=16, resolution=6.25)
     clean = DenseSampler(8, tiny, camera).eval()
-    paper = DenseSampler(8, tiny, camera, compat="paper").eval()
+    paper = DenseSampler(8, tiny, camera, bev_flips=True).eval()
     paper.load_state_dict(clean.state_dict())
-    assert paper.rand_flip and not clean.rand_flip
+    assert paper.bev_flips and not clean.bev_flips
     feats = torch.randn(4, 8, 8, 16)
     with torch.no_grad():
         torch.testing.assert_close(clean(feats)["seg"], clean(feats)["seg"])

@@ -105,9 +105,9 @@ class _PointNeck(nn.Module):
 
 
 class _RecordingSampler(nn.Module):
-    def __init__(self, in_channels, grid, camera, rand_flip=False):
+    def __init__(self, in_channels, grid, camera, bev_flips=False):
         super().__init__()
-        self.rand_flip = rand_flip
+        self.bev_flips = bev_flips
 
     @classmethod
     def default_neck(cls, in_channels):
@@ -122,7 +122,7 @@ def test_image_flip_is_per_sample_and_undone_after_the_neck() -> None:
     torch.manual_seed(0)
     image = torch.rand(8, 3, 32, 64)
     plain = BEVNet(_PoolBackbone(), functools.partial(_RecordingSampler), grid=SMALL)
-    flipping = BEVNet(_PoolBackbone(), functools.partial(_RecordingSampler, rand_flip=True), grid=SMALL)
+    flipping = BEVNet(_PoolBackbone(), functools.partial(_RecordingSampler, bev_flips=True), grid=SMALL)
     assert not plain.rand_flip and flipping.rand_flip  # follows the sampler's switch
     plain(image)
     flipping.eval()(image)  # active in eval too, as the reference
@@ -134,13 +134,14 @@ def test_image_flip_is_per_sample_and_undone_after_the_neck() -> None:
     torch.testing.assert_close(flipping.sampler.seen, plain.sampler.seen)
 
 
-def test_paper_dense_turns_on_image_flip() -> None:
-    net = BEVNet(
-        Backbone("resnet18", compat="paper"), functools.partial(DenseSampler, compat="paper"), grid=SMALL
-    )
-    assert net.rand_flip and net.sampler.rand_flip
-    assert not _small_net().rand_flip
-    assert not _small_net(rand_flip=False).sampler.rand_flip
+def test_dense_bev_flips_turn_on_the_image_flip() -> None:
+    # docs/reference.md#quirk-flips-active-at-eval
+    flips = functools.partial(DenseSampler, bev_flips=True)
+    net = BEVNet(Backbone("resnet18"), flips, grid=SMALL)
+    assert net.rand_flip and net.sampler.bev_flips
+    assert not _small_net().rand_flip and not _small_net().sampler.bev_flips
+    overridden = BEVNet(Backbone("resnet18"), flips, grid=SMALL, rand_flip=False)
+    assert not overridden.rand_flip and overridden.sampler.bev_flips
 
 
 def _compose(overrides):
@@ -156,7 +157,7 @@ def test_build_net_from_composed_config(extra, neck_cls) -> None:
     )
     net = build_net(cfg.model, instantiate(cfg.grid), instantiate(cfg.camera))
     assert isinstance(net, BEVNet) and isinstance(net.neck, neck_cls)
-    assert isinstance(net.sampler, DenseSampler) and net.sampler.compat == cfg.compat.name
+    assert isinstance(net.sampler, DenseSampler) and net.sampler.bev_flips is cfg.compat.bev_flips is False
     with torch.no_grad():
         out = net.eval()(torch.rand(1, 3, 32, 64))
     assert out["seg"].shape == (1, 1, 40, 40)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import timm
 import torch
@@ -27,10 +28,11 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 EFFICIENTNET_DROP_PATH = 0.2
 #: BatchNorm of the reference EfficientNet library (PyTorch momentum convention),
 #: docs/reference.md#quirk-efficientnet-batchnorm-settings.
-EFFICIENTNET_PAPER_BN = {"bn_momentum": 0.01, "bn_eps": 1e-3}
+EFFICIENTNET_REFERENCE_BN = {"bn_momentum": 0.01, "bn_eps": 1e-3}
 
-NORMALIZATIONS = ("imagenet", "dur360bev", "center", "none", "auto")
-COMPAT_MODES = ("clean", "paper")
+#: "reference" stands for the reference's choice per family (docs/reference.md#quirk-no-imagenet-normalisation).
+NORMALIZATIONS = ("imagenet", "dur360bev", "center", "none", "reference")
+Normalize = Literal["imagenet", "dur360bev", "center", "none", "reference"]
 
 
 @dataclass(frozen=True)
@@ -48,15 +50,13 @@ BACKBONES: dict[str, _Spec] = {
 }
 
 
-def resolve_normalize(name: str, normalize: str | None, compat: str) -> str:
-    """Resolve ``normalize="auto"`` (clean → imagenet; paper → dur360bev for ResNets, center for EfficientNets)."""
+def resolve_normalize(name: str, normalize: str | None) -> str:
+    """Resolve ``normalize="reference"`` to the reference's choice: dur360bev for ResNets, center for EfficientNets."""
     normalize = "none" if normalize is None else normalize
     if normalize not in NORMALIZATIONS:
         raise ValueError(f"Backbone normalize={normalize!r} is unknown; use one of {NORMALIZATIONS}")
-    if normalize != "auto":
+    if normalize != "reference":
         return normalize
-    if compat == "clean":
-        return "imagenet"
     return "dur360bev" if BACKBONES[name].family == "resnet" else "center"
 
 
@@ -66,10 +66,11 @@ class Backbone(nn.Module):
     Args:
         name: one of ``BACKBONES`` (resnet101, efficientnet_b4, resnet18, efficientnet_b0).
         pretrained: None (random init), a local state-dict file, or "hub" (timm download; opt-in).
-        normalize: "imagenet" | "dur360bev" | "center" (x − 0.5) | "none" | "auto" (see ``resolve_normalize``).
-        compat: "clean" or "paper"; selects the "auto" normalisation and the EfficientNet BatchNorm settings
-            (paper: momentum 0.01, eps 1e-3 as the reference library; clean: timm's 0.1 / 1e-5, which its hub
-            weights were trained with).
+        normalize: "imagenet" | "dur360bev" | "center" (x − 0.5) | "none" | "reference" (the reference's choice
+            for the family, see ``resolve_normalize``; docs/reference.md#quirk-no-imagenet-normalisation).
+        reference_batchnorm: EfficientNet BatchNorm momentum 0.01, eps 1e-3 as the reference library; False keeps
+            timm's 0.1 / 1e-5, which its hub weights were trained with (#quirk-efficientnet-batchnorm-settings).
+            No effect on ResNets.
         drop_path_rate: EfficientNet stochastic depth, block i of the n kept blocks gets rate·i/n (as the
             reference, 0.2·i/22 for b4); ignored for ResNets, which the reference trains without it.
     """
@@ -80,24 +81,22 @@ class Backbone(nn.Module):
         self,
         name: str,
         pretrained: str | None = None,
-        normalize: str = "auto",
-        compat: str = "clean",
+        normalize: Normalize = "imagenet",
+        reference_batchnorm: bool = False,
         drop_path_rate: float = EFFICIENTNET_DROP_PATH,
     ) -> None:
         super().__init__()
         if name not in BACKBONES:
             raise ValueError(f"Backbone name={name!r} is unknown; use one of {sorted(BACKBONES)}")
-        if compat not in COMPAT_MODES:
-            raise ValueError(f"Backbone compat={compat!r} is unknown; use one of {COMPAT_MODES}")
         spec = BACKBONES[name]
         self.name = name
         self.family = spec.family
-        self.compat = compat
-        self.normalize = resolve_normalize(name, normalize, compat)
+        self.normalize = resolve_normalize(name, normalize)
+        self.reference_batchnorm = bool(reference_batchnorm)
         hub = pretrained == "hub"
         kwargs: dict = {"features_only": True, "out_indices": (2, 3), "pretrained": hub}
-        if spec.family == "efficientnet" and compat == "paper":
-            kwargs.update(EFFICIENTNET_PAPER_BN)
+        if spec.family == "efficientnet" and self.reference_batchnorm:
+            kwargs.update(EFFICIENTNET_REFERENCE_BN)
         body = timm.create_model(name, **kwargs)
         if spec.family == "efficientnet":
             self._truncate_efficientnet(body, drop_path_rate)

@@ -24,8 +24,8 @@ class BEVNet(nn.Module):
             sampler class's ``default_neck``.
         grid, camera: BEV lattice and camera (defaults: the reference 200 × 200 grid and 203° camera).
         rand_flip: the reference's random horizontal image flip, undone on the neck output
-            (docs/reference.md#random-flips); None → follow the sampler's ``rand_flip`` (on for the dense
-            sampler under compat "paper"). Active in train and eval, as the reference.
+            (docs/reference.md#random-flips); None → follow the sampler's ``bev_flips`` switch (the dense
+            sampler's, docs/reference.md#quirk-flips-active-at-eval). Active in train and eval, as the reference.
     """
 
     def __init__(
@@ -61,7 +61,7 @@ class BEVNet(nn.Module):
         if not isinstance(sampler, nn.Module):
             sampler = sampler(in_channels=neck.out_channels, grid=self.grid, camera=self.camera)
         self.sampler = sampler
-        self.rand_flip = bool(getattr(sampler, "rand_flip", False)) if rand_flip is None else bool(rand_flip)
+        self.rand_flip = bool(getattr(sampler, "bev_flips", False)) if rand_flip is None else bool(rand_flip)
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """(B, 3, H, W) in [0, 1], H and W divisible by 16 → dict(seg, center, offset, mask), each (B, ·, R, C)."""

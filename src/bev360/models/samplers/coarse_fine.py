@@ -8,12 +8,13 @@ N_anchor best coarse scores; the two outputs are averaged where both sampled. Ev
 pillars. Every op is pure PyTorch (``bev360.models.sparse``); cost at the two finest U-Net levels scales with the
 number of sampled pillars.
 
-``compat="paper"`` keeps the reference behaviour that moves published numbers: one coarse permutation shared by
-the batch, fine truncation in raster order of the lattice index (not by score), and a Fourier embedding of raw
-metres (x forward, y left, z **down**, the reference's frame, #lifting-lattice), which aliases to a handful of
-codes (#quirk-raw-metre-embedding).
-``compat="clean"`` draws one permutation per sample, keeps the best-scoring fine pillars, and embeds grid
-coordinates normalised to [−1, 1] (``BEVGrid.normalized_coords``).
+Three switches keep reference behaviour that moves published numbers (``conf/compat/paper.yaml`` turns all on):
+``shared_coarse_permutation`` draws one coarse permutation for the whole batch (#quirk-shared-coarse-permutation),
+``fine_order="raster"`` truncates the fine pillars in raster order of the lattice index, not by score
+(#quirk-fine-truncation-in-raster-order), and ``embedding_coords="raw_metres"`` feeds the Fourier embedding raw
+metres (x forward, y left, z **down**, the reference's frame, #lifting-lattice), which alias to a handful of codes
+(#quirk-raw-metre-embedding). The clean defaults draw one permutation per sample, keep the best-scoring fine
+pillars, and embed grid coordinates normalised to [−1, 1] (``BEVGrid.normalized_coords``).
 
 Host syncs: a training forward reads the device only for the ``nonzero`` of each data-dependent pooled layout
 (3 per pass); an evaluation forward, whose layouts are all full grids, never does. The consistency checks that read
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -47,7 +48,8 @@ from bev360.models.sparse import (
     submanifold_conv2d,
 )
 
-COMPAT_MODES = ("clean", "paper")
+FINE_ORDERS = ("score", "raster")
+EMBEDDING_COORDS = ("normalized", "raw_metres")
 OUTPUT_KEYS = ("seg", "center", "offset")
 
 #: Optimizer steps taken in this process by any ``torch.optim.Optimizer``; part of the cached-embedding key.
@@ -202,7 +204,12 @@ class CoarseFineSampler(nn.Module):
     Args:
         in_channels: channels of the stride-8 feature map (the neck's output, 128).
         grid, camera: the BEV lattice and the camera projecting it into the feature map.
-        compat: "clean" or "paper" (see the module docstring).
+        shared_coarse_permutation: one coarse permutation shared by the batch, as the reference; False draws one
+            per sample (see the module docstring).
+        fine_order: how active fine pillars are truncated: "score" (the window's best anchor score) or "raster"
+            (lattice raster order, as the reference).
+        embedding_coords: what the Fourier embedding sees: "normalized" ([−1, 1] per axis) or "raw_metres" (as the
+            reference).
         n_coarse, n_anchor, n_fine: pillars per sample of the coarse pass, anchors, pillars of the fine pass
             (0 disables the fine pass).
         fine_window: side of the square window dilating each anchor (odd).
@@ -218,7 +225,9 @@ class CoarseFineSampler(nn.Module):
         in_channels: int,
         grid: BEVGrid,
         camera: DualFisheyeCamera,
-        compat: str = "clean",
+        shared_coarse_permutation: bool = False,
+        fine_order: Literal["score", "raster"] = "score",
+        embedding_coords: Literal["normalized", "raw_metres"] = "normalized",
         n_coarse: int = 2500,
         n_anchor: int = 100,
         n_fine: int = 2500,
@@ -232,8 +241,12 @@ class CoarseFineSampler(nn.Module):
     ) -> None:
         super().__init__()
         num_cells = grid.rows * grid.cols
-        if compat not in COMPAT_MODES:
-            raise ValueError(f"CoarseFineSampler compat must be one of {COMPAT_MODES}, got {compat!r}")
+        if fine_order not in FINE_ORDERS:
+            raise ValueError(f"CoarseFineSampler fine_order must be one of {FINE_ORDERS}, got {fine_order!r}")
+        if embedding_coords not in EMBEDDING_COORDS:
+            raise ValueError(
+                f"CoarseFineSampler embedding_coords must be one of {EMBEDDING_COORDS}, got {embedding_coords!r}"
+            )
         if conv_mode not in CONV_MODES:
             raise ValueError(f"CoarseFineSampler conv_mode must be one of {CONV_MODES}, got {conv_mode!r}")
         if not 1 <= n_coarse <= num_cells:
@@ -251,7 +264,9 @@ class CoarseFineSampler(nn.Module):
         if fine_window < 1 or fine_window % 2 == 0:
             raise ValueError(f"fine_window must be a positive odd size, got {fine_window}")
         self.in_channels = int(in_channels)
-        self.grid, self.camera, self.compat = grid, camera, compat
+        self.grid, self.camera = grid, camera
+        self.shared_coarse_permutation = bool(shared_coarse_permutation)
+        self.fine_order, self.embedding_coords = fine_order, embedding_coords
         self.n_coarse, self.n_anchor, self.n_fine, self.fine_window = n_coarse, n_anchor, n_fine, fine_window
         self.conv_mode, self.dense_threshold = conv_mode, dense_threshold
         n_h = grid.num_heights
@@ -260,7 +275,7 @@ class CoarseFineSampler(nn.Module):
         lattice = grid.lattice(torch.float64)  # (R, C, H, 3) LiDAR frame, z up
         uv = camera.project(lattice).reshape(num_cells, n_h, 2)
         self.register_buffer("lattice_uv", uv.to(torch.float32), persistent=False)
-        if compat == "paper":
+        if embedding_coords == "raw_metres":
             # The reference's frame for the embedding: x forward, y left, z down (raw metres,
             # docs/reference.md#quirk-raw-metre-embedding).
             coords = torch.stack((lattice[..., 0], lattice[..., 1], -lattice[..., 2]), dim=-1)
@@ -323,7 +338,7 @@ class CoarseFineSampler(nn.Module):
 
     def coarse_indices(self, batch_size: int, device: torch.device) -> Tensor:
         """(B, n_coarse) flat BEV indices (row·cols + col) of random distinct pillars."""
-        if self.compat == "paper":
+        if self.shared_coarse_permutation:
             # The reference draws one permutation per forward, shared by every sample
             # (docs/reference.md#quirk-shared-coarse-permutation).
             perm = torch.randperm(self.num_cells, device=device)[: self.n_coarse]
@@ -335,15 +350,17 @@ class CoarseFineSampler(nn.Module):
 
         The top ``n_anchor`` scores per sample are dilated by a ``fine_window`` square (max-pool). Active pillars
         (inside a window) come first, then uniformly random inactive ones fill up to ``n_fine``. Among active ones,
-        "clean" ranks by the window's best anchor score (the max-pooled score), so truncation keeps the best
-        neighbourhoods; "paper" ranks by raster order of the reference lattice index
+        ``fine_order="score"`` ranks by the window's best anchor score (the max-pooled score), so truncation keeps
+        the best neighbourhoods; "raster" ranks by raster order of the reference lattice index
         (docs/reference.md#fine-sampling, #quirk-fine-truncation-in-raster-order). One batched topk over a
         sort key; active keys lie in (1, 2], random keys in [0, 1).
         """
         b, _, rows, cols = score.shape
         flat = score.detach().to(torch.float32).reshape(b, rows * cols)
         top = flat.topk(self.n_anchor, dim=1).indices
-        if self.compat == "paper":
+        raster_order = self.fine_order == "raster"
+        if raster_order:
+            # The reference seeds a window at every top-k anchor, scored or not; only activity matters here.
             anchors = torch.zeros_like(flat).scatter_(1, top, 1.0)
         else:
             # Anchors only where a pillar was scored: an unsampled cell (score 0) never seeds a window.
@@ -351,7 +368,7 @@ class CoarseFineSampler(nn.Module):
         k = self.fine_window
         dilated = F.max_pool2d(anchors.view(b, 1, rows, cols), k, 1, k // 2).reshape(b, rows * cols)
         active = dilated > 0
-        if self.compat == "paper":
+        if raster_order:
             # Lattice raster index of BEV cell (row, col): the lattice runs rear→front and right→left
             # (docs/reference.md#feature-pulling),
             # i.e. the reverse of the BEV flat order.

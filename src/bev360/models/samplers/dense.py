@@ -16,8 +16,6 @@ from bev360.models.heads import DenseHeads
 from bev360.models.necks import UpsampleConcatNeck
 from bev360.models.norms import InstanceNorm2d
 
-COMPAT_MODES = ("clean", "paper")
-
 
 def dense_sampling_grid(grid: BEVGrid, camera: DualFisheyeCamera) -> Tensor:
     """(Y·R, C, 2) grid_sample coordinates of every lattice point, height-major (row y·R + r holds height y)."""
@@ -82,10 +80,10 @@ class DenseSampler(nn.Module):
         in_channels: channels of the neck output (128 in both reference models).
         grid: BEV lattice (rows × cols pillars × heights).
         camera: projection of lattice points into the upright frame.
-        compat: "clean" or "paper"; "paper" turns on the reference's random BEV flips (also at eval).
+        bev_flips: the reference's random BEV flips around the decoder (and, through ``BEVNet``, its image
+            flip), active in train and eval as the reference (docs/reference.md#quirk-flips-active-at-eval).
         bev_channels: width of the compressed BEV map and of the U-Net input/output (128 as the reference).
         head_channels: hidden width of each head; None → ``bev_channels`` (the reference: 128).
-        rand_flip: override the flip switch; None → on exactly under compat "paper".
     """
 
     def __init__(
@@ -93,19 +91,15 @@ class DenseSampler(nn.Module):
         in_channels: int,
         grid: BEVGrid,
         camera: DualFisheyeCamera,
-        compat: str = "clean",
+        bev_flips: bool = False,
         bev_channels: int = 128,
-        rand_flip: bool | None = None,
         head_channels: int | None = None,
     ) -> None:
         super().__init__()
-        if compat not in COMPAT_MODES:
-            raise ValueError(f"DenseSampler compat={compat!r} is unknown; use one of {COMPAT_MODES}")
         self.in_channels = int(in_channels)
         self.grid = grid
         self.camera = camera
-        self.compat = compat
-        self.rand_flip = (compat == "paper") if rand_flip is None else bool(rand_flip)
+        self.bev_flips = bool(bev_flips)
         # The lattice → image table is constant: project once, move with the module, never save it.
         self.register_buffer("sampling_grid", dense_sampling_grid(grid, camera), persistent=False)
         self.compressor = nn.Sequential(
@@ -146,7 +140,7 @@ class DenseSampler(nn.Module):
     def forward(self, feats: Tensor) -> dict[str, Tensor]:
         """(B, C, h, w) stride-8 features → dict(seg, center, offset, mask) on the (R, C') BEV grid."""
         vol = self.lift(feats)
-        flips = self._draw_flips(vol.shape[0], vol.device) if self.rand_flip else None
+        flips = self._draw_flips(vol.shape[0], vol.device) if self.bev_flips else None
         if flips is not None:
             vol = _flip_bev(vol, *flips)
         x = self.compressor(vol)  # (B, 128, R, C')
