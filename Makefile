@@ -30,7 +30,7 @@ help:
 	@echo "make test     - run the test suite"
 	@echo "make train    - generate the synthetic set if missing, train the quickstart, evaluate"
 	@echo "make data     - generate the default synthetic dataset into $(DATA_DIR)"
-	@echo "make lint     - ruff check + format check"
+	@echo "make lint     - ruff check + format check + mypy (config: [tool.mypy] in pyproject.toml)"
 	@echo "make gpu-check - on one CUDA GPU: smoke trainings, bench of the paper presets, CPU parity (<= 8 min)"
 
 $(VENV)/bin/python:
@@ -86,6 +86,7 @@ dashboard: install
 lint: install
 	$(VENV)/bin/ruff check src tests
 	$(VENV)/bin/ruff format --check src tests
+	$(VENV)/bin/mypy
 
 format: install
 	$(VENV)/bin/ruff format src tests

@@ -7,6 +7,7 @@ import os
 import random
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -195,17 +196,14 @@ def test_wandb_offline_run_is_written_under_the_run_dir(compose_fast, tmp_path: 
     train(cfg)
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1, list((tmp_path / "run").iterdir())
-    history: dict[str, str] = {}
-    summary: dict[str, str] = {}
-    for record in wandb_records(next(runs[0].glob("run-*.wandb"))):
-        if record.WhichOneof("record_type") == "history":
-            history.update(
-                {item.key or "/".join(item.nested_key): item.value_json for item in record.history.item}
-            )
-        if record.WhichOneof("record_type") == "summary":
-            summary.update(
-                {item.key or "/".join(item.nested_key): item.value_json for item in record.summary.update}
-            )
+    # wandb.finish() returns once its service has the records; on a loaded machine the last ones (the final
+    # summary) can reach the file a moment later, so read until they are there (bounded).
+    deadline = time.monotonic() + 60
+    while True:
+        history, summary = _history_and_summary(next(runs[0].glob("run-*.wandb")))
+        if any(k.startswith("final/") for k in summary) or time.monotonic() > deadline:
+            break
+        time.sleep(1)
     record = read_record(tmp_path / "run" / "metrics.json")
     # The W&B summary holds exactly the record's set headline fields.
     assert {k for k in summary if k.startswith("final/")} == {f"final/{k}" for k in record.headline()}
@@ -217,6 +215,22 @@ def test_wandb_offline_run_is_written_under_the_run_dir(compose_fast, tmp_path: 
     assert history["val/bev/_type"] == '"images/separated"'
     assert list(runs[0].glob("files/media/images/val/bev_*.png")), "no BEV picture in the W&B run"
     assert (tmp_path / "run" / "csv" / "metrics.csv").is_file()  # csv next to it
+
+
+def _history_and_summary(path: Path) -> tuple[dict[str, str], dict[str, str]]:
+    """The history and summary items of an offline W&B run log, by key."""
+    history: dict[str, str] = {}
+    summary: dict[str, str] = {}
+    for record in wandb_records(path):
+        if record.WhichOneof("record_type") == "history":
+            history.update(
+                {item.key or "/".join(item.nested_key): item.value_json for item in record.history.item}
+            )
+        if record.WhichOneof("record_type") == "summary":
+            summary.update(
+                {item.key or "/".join(item.nested_key): item.value_json for item in record.summary.update}
+            )
+    return history, summary
 
 
 def wandb_records(path: Path) -> list:

@@ -38,6 +38,13 @@ class RangeIoU(Metric):
     # The last-batch states are replaced, not summed, on each update, so forward() must not merge batch
     # states into the running ones by summation; a full update per forward() keeps them right.
     full_state_update = True
+    # States registered by add_state in __init__ (declared so type checkers see tensors, not Tensor | Module).
+    intersection: Tensor
+    union: Tensor
+    last_intersection: Tensor
+    last_union: Tensor
+    predicted: Tensor
+    labelled: Tensor
 
     def __init__(
         self,

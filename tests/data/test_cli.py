@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data import synthetic as S
 from bev360.data.__main__ import main
 
@@ -35,7 +35,7 @@ def test_verify_ok(small_set: Path, capsys):
 
 
 def test_verify_catches_a_deleted_frame(copy_of: Path, capsys):
-    victim = L.Layout(copy_of).label_path(L.stem(1))
+    victim = layout.Layout(copy_of).label_path(layout.stem(1))
     victim.unlink()
     assert main(["verify", str(copy_of)]) == 1
     out = capsys.readouterr().out
@@ -43,7 +43,7 @@ def test_verify_catches_a_deleted_frame(copy_of: Path, capsys):
 
 
 def test_verify_catches_a_timestamp_count_mismatch(copy_of: Path, capsys):
-    ts = L.Layout(copy_of).timestamps_path("oxts")
+    ts = layout.Layout(copy_of).timestamps_path("oxts")
     ts.write_text(ts.read_text() + "2023-06-13 10:00:09.000000000\n")
     assert main(["verify", str(copy_of), "--no-md5"]) == 1
     out = capsys.readouterr().out
@@ -51,9 +51,9 @@ def test_verify_catches_a_timestamp_count_mismatch(copy_of: Path, capsys):
 
 
 def test_verify_catches_a_changed_file_and_a_bad_split(copy_of: Path, capsys):
-    layout = L.Layout(copy_of)
-    layout.oxts_path(L.stem(0)).write_text("54.0 -1.0 10.0 0.0 0.0 0.0\n")
-    L.write_split(layout.split_path(), [0, 2], [1, 3])
+    tree = layout.Layout(copy_of)
+    tree.oxts_path(layout.stem(0)).write_text("54.0 -1.0 10.0 0.0 0.0 0.0\n")
+    layout.write_split(tree.split_path(), [0, 2], [1, 3])
     assert main(["verify", str(copy_of)]) == 1
     out = capsys.readouterr().out
     assert "oxts/data/0000000000.txt" in out and "changed" in out
@@ -78,7 +78,7 @@ def test_show_writes_frame_above_bev_panel(tmp_path: Path, capsys):
 
 
 def test_synth_if_missing_is_a_no_op_on_a_complete_set(small_set: Path, capsys):
-    md5 = L.Layout(small_set).md5_path()
+    md5 = layout.Layout(small_set).md5_path()
     stamp = md5.stat().st_mtime_ns
     assert (
         main(

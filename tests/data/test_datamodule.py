@@ -6,8 +6,7 @@ import pytest
 import torch
 
 import bev360.data
-from bev360.data import Dur360BEVDataModule
-from bev360.data import layout as L
+from bev360.data import Dur360BEVDataModule, layout
 from bev360.data.errors import DatasetLayoutError
 
 from .helpers import write_dataset
@@ -25,8 +24,8 @@ def _stems(loader):
 def test_loaders_cover_splits_in_order(root):
     dm = Dur360BEVDataModule(root, batch_size=2, shuffle_train=False)
     dm.setup("fit")
-    assert _stems(dm.val_dataloader()) == [L.stem(k) for k in (5, 6, 7)]
-    assert _stems(dm.train_dataloader()) == [L.stem(k) for k in range(5)]
+    assert _stems(dm.val_dataloader()) == [layout.stem(k) for k in (5, 6, 7)]
+    assert _stems(dm.train_dataloader()) == [layout.stem(k) for k in range(5)]
     dm.setup("test")
     assert _stems(dm.test_dataloader()) == _stems(dm.val_dataloader())
 
@@ -50,7 +49,7 @@ def test_batches_with_worker_processes(root):
     assert [b["image"].shape[0] for b in batches] == [3, 2]
     assert batches[0]["bev_seg"].shape == (3, 1, 200, 200)
     assert [len(b["boxes"]) for b in batches] == [3, 2]
-    assert _stems(batches) == [L.stem(k) for k in range(5)]
+    assert _stems(batches) == [layout.stem(k) for k in range(5)]
 
 
 def test_persistent_workers_off_without_workers(root):
@@ -114,8 +113,8 @@ def test_prepare_data_refuses_non_empty_foreign_folder(tmp_path, fake_generator)
 
 def test_prepare_data_resumes_partial_tree(tmp_path, fake_generator):
     root = tmp_path / "partial"
-    L.write_image(
-        L.Layout(root).image_path(L.stem(0)), np.zeros((16, 32, 3), np.uint8)
+    layout.write_image(
+        layout.Layout(root).image_path(layout.stem(0)), np.zeros((16, 32, 3), np.uint8)
     )  # interrupted: no split yet
     Dur360BEVDataModule(root, synthetic={"frames": 4}).prepare_data()
     assert len(fake_generator) == 1

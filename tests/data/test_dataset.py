@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from bev360.data import Dur360BEVDataset, collate_bev, raw_to_upright
-from bev360.data import layout as L
+from bev360.data import Dur360BEVDataset, collate_bev, layout, raw_to_upright
 from bev360.data.errors import DatasetFormatError, DatasetLayoutError
 from bev360.data.targets import class_boxes, rasterize_labels
 
@@ -21,8 +20,8 @@ def test_split_lengths_and_indices(root):
     everything = Dur360BEVDataset(root, split="all")
     assert (len(train), len(val), len(everything)) == (5, 2, 7)
     assert [val[i]["index"] for i in range(2)] == [3, 4]
-    assert [train[i]["stem"] for i in range(len(train))] == [L.stem(k) for k in (0, 1, 2, 5, 6)]
-    assert val[-1]["stem"] == L.stem(4)
+    assert [train[i]["stem"] for i in range(len(train))] == [layout.stem(k) for k in (0, 1, 2, 5, 6)]
+    assert val[-1]["stem"] == layout.stem(4)
     with pytest.raises(IndexError):
         val[2]
 
@@ -30,16 +29,16 @@ def test_split_lengths_and_indices(root):
 def test_len_counts_items_not_timestamp_lines(root):
     # Reference bug (docs/reference.md#quirk-length-counts-timestamp-lines): len() was the line count of
     # image/timestamps.txt.
-    lay = L.Layout(root)
+    lay = layout.Layout(root)
     for modality in ("image", "labels", "oxts"):
-        L.write_timestamps(lay.timestamps_path(modality), [str(k) for k in range(50)])
+        layout.write_timestamps(lay.timestamps_path(modality), [str(k) for k in range(50)])
     assert len(Dur360BEVDataset(root, split="all")) == 7
 
 
 def test_item_contents_match_files(root):
     ds = Dur360BEVDataset(root, split="all")
     item = ds[1]
-    assert item["stem"] == L.stem(1) and item["index"] == 1
+    assert item["stem"] == layout.stem(1) and item["index"] == 1
     img = item["image"]
     assert img.dtype == torch.float32 and img.shape == (3, 16, 32)
     expected = raw_to_upright(frame_image(1, (16, 32))).astype(np.float32) / 255
@@ -87,15 +86,15 @@ def test_cache_serves_identical_items_from_memory_after_the_first_load(root):
     plain = Dur360BEVDataset(root, split="all", image_size=(8, 16))
     cached = Dur360BEVDataset(root, split="all", image_size=(8, 16), cache=True)
     first = [cached[i] for i in range(len(cached))]
-    lay = L.Layout(root)
+    lay = layout.Layout(root)
     for i in range(len(cached)):  # the files are gone: later epochs must not need them
-        lay.image_path(L.stem(i)).unlink()
-        lay.label_path(L.stem(i)).unlink()
+        lay.image_path(layout.stem(i)).unlink()
+        lay.label_path(layout.stem(i)).unlink()
     for i, item in enumerate(first):
         again = cached[i]
         for key in ("image", "bev_seg", "center", "offset", "boxes"):
             torch.testing.assert_close(again[key], item[key], rtol=0, atol=0)
-        assert again["stem"] == L.stem(i) and again["image"].dtype == torch.float32
+        assert again["stem"] == layout.stem(i) and again["image"].dtype == torch.float32
         # a consumer scribbling on its image does not reach the cache
         again["image"].zero_()
         assert cached[i]["image"].max() > 0
@@ -105,11 +104,11 @@ def test_cache_serves_identical_items_from_memory_after_the_first_load(root):
 
 def test_lidar_is_never_read_unless_asked(tmp_path):
     root = write_dataset(tmp_path, n_frames=3, val=(0, 1), lidar=True)
-    lay = L.Layout(root)
-    lay.lidar_path(L.stem(1)).write_bytes(b"\x00" * 7)  # corrupt: not a multiple of 36 bytes
-    lay.lidar_path(L.stem(2)).unlink()  # missing
+    lay = layout.Layout(root)
+    lay.lidar_path(layout.stem(1)).write_bytes(b"\x00" * 7)  # corrupt: not a multiple of 36 bytes
+    lay.lidar_path(layout.stem(2)).unlink()  # missing
     cam_only = Dur360BEVDataset(root, split="all")
-    assert [cam_only[i]["stem"] for i in range(3)] == [L.stem(k) for k in range(3)]
+    assert [cam_only[i]["stem"] for i in range(3)] == [layout.stem(k) for k in range(3)]
     with pytest.raises(DatasetLayoutError, match="ouster_points"):
         Dur360BEVDataset(root, split="all", load_lidar=True)
 
@@ -118,15 +117,17 @@ def test_lidar_and_oxts_when_asked(tmp_path):
     root = write_dataset(tmp_path, n_frames=2, val=(0, 1), lidar=True, oxts=True, points_per_frame=5)
     item = Dur360BEVDataset(root, split="all", load_lidar=True, load_oxts=True)[1]
     assert item["points"].shape == (5, 9) and item["points"].dtype == torch.float32
-    np.testing.assert_array_equal(item["points"].numpy(), L.read_lidar(L.Layout(root).lidar_path(L.stem(1))))
+    np.testing.assert_array_equal(
+        item["points"].numpy(), layout.read_lidar(layout.Layout(root).lidar_path(layout.stem(1)))
+    )
     assert item["oxts"].dtype == torch.float64
     assert item["oxts"][0].item() == pytest.approx(54.77 + 1e-6, abs=1e-12)
 
 
 def test_corrupt_png_and_bad_label_name_the_file(root):
-    lay = L.Layout(root)
-    lay.image_path(L.stem(5)).write_bytes(b"garbage")
-    lay.label_path(L.stem(6)).write_text("Car 1 2 3\n")
+    lay = layout.Layout(root)
+    lay.image_path(layout.stem(5)).write_bytes(b"garbage")
+    lay.label_path(layout.stem(6)).write_text("Car 1 2 3\n")
     ds = Dur360BEVDataset(root, split="all")
     with pytest.raises(DatasetFormatError, match=r"0000000005\.png"):
         ds[5]
@@ -138,11 +139,11 @@ def test_construction_fails_with_clear_layout_errors(tmp_path):
     with pytest.raises(DatasetLayoutError, match="python -m bev360.data synth"):
         Dur360BEVDataset(tmp_path / "missing")
     root = write_dataset(tmp_path / "ds", n_frames=4, val=(1, 1))
-    L.Layout(root).split_path().unlink()
+    layout.Layout(root).split_path().unlink()
     with pytest.raises(DatasetLayoutError, match="dataset_indices.pkl"):
         Dur360BEVDataset(root, split="train")
     assert len(Dur360BEVDataset(root, split="all")) == 4
-    L.write_split(L.Layout(root).split_path(), [0, 1], [9])
+    layout.write_split(layout.Layout(root).split_path(), [0, 1], [9])
     with pytest.raises(DatasetLayoutError, match="out of range|refers to frame position 9"):
         Dur360BEVDataset(root, split="val")
 
@@ -164,7 +165,7 @@ def test_collate_variable_box_counts(root):
     assert batch["image"].shape == (3, 3, 16, 32)
     assert batch["bev_seg"].shape == (3, 1, 200, 200) and batch["offset"].shape == (3, 2, 200, 200)
     assert [b.shape[0] for b in batch["boxes"]] == [0, 1, 2]
-    assert batch["stem"] == [L.stem(k) for k in range(3)]
+    assert batch["stem"] == [layout.stem(k) for k in range(3)]
     assert batch["index"].tolist() == [0, 1, 2]
     assert batch["oxts"].shape == (3, 6)
     with pytest.raises(ValueError, match="keys"):

@@ -4,7 +4,7 @@ import tarfile
 import numpy as np
 import pytest
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.download import check_parts_md5, join_parts, merge_datasets, safe_extract
 from bev360.data.errors import DatasetDownloadError, UnsafeArchiveError
 
@@ -32,7 +32,7 @@ def test_parts_md5_join_extract_round_trip(tmp_path):
     src = write_dataset(tmp_path / "src", n_frames=4, val=(1, 1))
     archive = _tar_of(src, tmp_path / "whole.tar.gz")
     parts = _split_bytes(archive, 3, ["aa", "ab", "ac"])
-    sums = {p.name: L.file_md5(p) for p in parts}
+    sums = {p.name: layout.file_md5(p) for p in parts}
     md5_file = tmp_path / "parts.md5"
     md5_file.write_text("".join(f"{v}  {k}\n" for k, v in sums.items()))
     check_parts_md5(parts, md5_file)
@@ -41,8 +41,8 @@ def test_parts_md5_join_extract_round_trip(tmp_path):
     assert joined.read_bytes() == archive.read_bytes()
     out = safe_extract(joined, tmp_path / "out")
     root = out / "Dur360BEV_Dataset"
-    assert L.check_layout(root) == [L.stem(k) for k in range(4)]
-    assert L.check_md5sums(root) == []
+    assert layout.check_layout(root) == [layout.stem(k) for k in range(4)]
+    assert layout.check_md5sums(root) == []
 
 
 def test_join_sorts_numeric_suffixes_naturally(tmp_path):
@@ -60,11 +60,11 @@ def test_md5_mismatch_names_the_part(tmp_path):
     a, b = tmp_path / "Dur360BEV_dataset.tar.aa", tmp_path / "Dur360BEV_dataset.tar.ab"
     a.write_bytes(b"one")
     b.write_bytes(b"two")
-    sums = {a.name: L.file_md5(a), b.name: L.file_md5(a)}
+    sums = {a.name: layout.file_md5(a), b.name: layout.file_md5(a)}
     with pytest.raises(DatasetDownloadError, match=r"tar\.ab: md5"):
         check_parts_md5([a, b], sums)
     with pytest.raises(DatasetDownloadError, match="no checksum"):
-        check_parts_md5([a, b], {a.name: L.file_md5(a)})
+        check_parts_md5([a, b], {a.name: layout.file_md5(a)})
 
 
 def _tar_with(path, members):
@@ -130,28 +130,28 @@ def test_merge_offsets_indices_and_appends_timestamps(tmp_path):
     initial = write_dataset(tmp_path / "initial", n_frames=5, val=(3, 2), lidar=True)
     extended = write_dataset(tmp_path / "extended", n_frames=4, val=(0, 1), version="extended", lidar=True)
     out = merge_datasets(initial, extended, tmp_path / "complete")
-    stems = L.check_layout(out, "complete", require_lidar=True)
-    assert stems == [L.stem(k) for k in range(5)] + [L.stem(10**9 + k) for k in range(4)]
-    split = L.read_split(L.Layout(out).split_path("complete"))
+    stems = layout.check_layout(out, "complete", require_lidar=True)
+    assert stems == [layout.stem(k) for k in range(5)] + [layout.stem(10**9 + k) for k in range(4)]
+    split = layout.read_split(layout.Layout(out).split_path("complete"))
     np.testing.assert_array_equal(split["train_indices"], [0, 1, 2, 6, 7, 8])
     np.testing.assert_array_equal(split["test_indices"], [3, 4, 5])
     # Offset indices point at the same frames as in the extended release.
     assert stems[5] == "1000000000"
-    ts = L.Layout(out).timestamps_path("image").read_text()
+    ts = layout.Layout(out).timestamps_path("image").read_text()
     # Real newlines (reference bug: docs/reference.md#quirk-merge-writes-literal-newline).
     assert ts.count("\n") == 9 and "\\n" not in ts
     assert (
-        L.read_timestamps(L.Layout(out).timestamps_path("labels"))[5]
-        == L.read_timestamps(L.Layout(extended).timestamps_path("labels"))[0]
+        layout.read_timestamps(layout.Layout(out).timestamps_path("labels"))[5]
+        == layout.read_timestamps(layout.Layout(extended).timestamps_path("labels"))[0]
     )
-    assert L.check_md5sums(out) == []
-    assert len(L.check_layout(out, "initial")) == 5 and len(L.check_layout(out, "extended")) == 4
-    assert (L.Layout(initial).image_path(L.stem(0))).is_file()  # copy, not move, by default
+    assert layout.check_md5sums(out) == []
+    assert len(layout.check_layout(out, "initial")) == 5 and len(layout.check_layout(out, "extended")) == 4
+    assert (layout.Layout(initial).image_path(layout.stem(0))).is_file()  # copy, not move, by default
 
 
 def test_merge_refuses_initial_split_not_covering_all_frames(tmp_path):
     initial = write_dataset(tmp_path / "initial", n_frames=5, val=(2, 1))
-    L.write_split(L.Layout(initial).split_path(), [0, 1], [2])
+    layout.write_split(layout.Layout(initial).split_path(), [0, 1], [2])
     extended = write_dataset(tmp_path / "extended", n_frames=2, val=(0, 1), version="extended")
     with pytest.raises(DatasetDownloadError, match="5 initial frames"):
         merge_datasets(initial, extended, tmp_path / "complete")

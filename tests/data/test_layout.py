@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.errors import DatasetFormatError, DatasetLayoutError
 
 from .helpers import frame_image, write_dataset
@@ -13,23 +13,23 @@ from .helpers import frame_image, write_dataset
 
 # ---------------------------------------------------------------------------------------------- naming / paths
 def test_stem_and_version_names():
-    assert L.stem(0) == "0000000000"
-    assert L.stem(16406) == "0000016406"
-    assert len(L.stem(10**9 + 5)) == L.STEM_DIGITS
+    assert layout.stem(0) == "0000000000"
+    assert layout.stem(16406) == "0000016406"
+    assert len(layout.stem(10**9 + 5)) == layout.STEM_DIGITS
     with pytest.raises(ValueError):
-        L.stem(-1)
-    assert [L.version_prefix(v) for v in L.VERSIONS] == ["0000", "1000", None]
-    assert [L.split_filename(v) for v in L.VERSIONS] == [
+        layout.stem(-1)
+    assert [layout.version_prefix(v) for v in layout.VERSIONS] == ["0000", "1000", None]
+    assert [layout.split_filename(v) for v in layout.VERSIONS] == [
         "dataset_indices.pkl",
         "dataset_ext_indices.pkl",
         "dataset_comp_indices.pkl",
     ]
     with pytest.raises(ValueError, match="version"):
-        L.split_filename("full")
+        layout.split_filename("full")
 
 
 def test_layout_paths(tmp_path):
-    lay = L.Layout(str(tmp_path))
+    lay = layout.Layout(str(tmp_path))
     assert lay.image_path("0000000007") == tmp_path / "image" / "data" / "0000000007.png"
     assert lay.label_path("0000000007") == tmp_path / "labels" / "data" / "0000000007.txt"
     assert lay.lidar_path("0000000007") == tmp_path / "ouster_points" / "data" / "0000000007.bin"
@@ -46,7 +46,7 @@ def test_layout_paths(tmp_path):
 
 
 def test_list_stems_reference_rule(tmp_path):
-    lay = L.Layout(tmp_path)
+    lay = layout.Layout(tmp_path)
     folder = lay.data_dir("image")
     folder.mkdir(parents=True)
     for name in [
@@ -68,8 +68,8 @@ def test_image_round_trip_keeps_rgb_order(tmp_path):
     img = frame_image(3, (16, 32))
     img[0, 0] = (255, 0, 0)  # pure red must stay in channel 0 (cv2 stores BGR)
     path = tmp_path / "f.png"
-    L.write_image(path, img)
-    back = L.read_image(path)
+    layout.write_image(path, img)
+    back = layout.read_image(path)
     assert back.dtype == np.uint8 and back.shape == (16, 32, 3)
     np.testing.assert_array_equal(back, img)
     assert tuple(back[0, 0]) == (255, 0, 0)
@@ -77,30 +77,30 @@ def test_image_round_trip_keeps_rgb_order(tmp_path):
 
 def test_image_taller_than_half_width_keeps_top_rows(tmp_path):
     img = frame_image(1, (20, 32))
-    L.write_image(tmp_path / "tall.png", img)
-    np.testing.assert_array_equal(L.read_image(tmp_path / "tall.png"), img[:16])
+    layout.write_image(tmp_path / "tall.png", img)
+    np.testing.assert_array_equal(layout.read_image(tmp_path / "tall.png"), img[:16])
 
 
 @pytest.mark.parametrize("hw", [(10, 32), (16, 33)])
 def test_image_bad_aspect_rejected(tmp_path, hw):
-    L.write_image(tmp_path / "bad.png", frame_image(0, hw))
+    layout.write_image(tmp_path / "bad.png", frame_image(0, hw))
     with pytest.raises(DatasetFormatError, match=r"bad\.png.*2:1"):
-        L.read_image(tmp_path / "bad.png")
+        layout.read_image(tmp_path / "bad.png")
 
 
 def test_image_corrupt_and_missing(tmp_path):
     (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     with pytest.raises(DatasetFormatError, match=r"c\.png.*corrupt"):
-        L.read_image(tmp_path / "c.png")
+        layout.read_image(tmp_path / "c.png")
     with pytest.raises(DatasetFormatError, match=r"m\.png.*missing"):
-        L.read_image(tmp_path / "m.png")
+        layout.read_image(tmp_path / "m.png")
 
 
 # ---------------------------------------------------------------------------------------------- labels
 def test_labels_kitti_size_order(tmp_path):
     path = tmp_path / "l.txt"
     path.write_text("Car 1.5 1.8 4.5 10 -5 -0.4 0.25\n\n  \nPedestrian 1.7 0.6 0.5 1 2 3 0\n")
-    objs = L.read_labels(path)
+    objs = layout.read_labels(path)
     assert [o.cls for o in objs] == ["Car", "Pedestrian"]
     # h w l → dz dy dx: stored box is [x, y, z, dx, dy, dz, yaw]
     np.testing.assert_array_equal(objs[0].box, [10, -5, -0.4, 4.5, 1.8, 1.5, 0.25])
@@ -108,11 +108,11 @@ def test_labels_kitti_size_order(tmp_path):
 
 def test_labels_round_trip_exact(tmp_path):
     rng = np.random.default_rng(0)
-    objs = [L.LabelObject(c, rng.normal(size=7)) for c in ("Car", "Truck", "Cyclist")]
-    L.write_labels(tmp_path / "l.txt", objs)
-    assert L.read_labels(tmp_path / "l.txt") == objs
-    L.write_labels(tmp_path / "empty.txt", [])
-    assert L.read_labels(tmp_path / "empty.txt") == []
+    objs = [layout.LabelObject(c, rng.normal(size=7)) for c in ("Car", "Truck", "Cyclist")]
+    layout.write_labels(tmp_path / "l.txt", objs)
+    assert layout.read_labels(tmp_path / "l.txt") == objs
+    layout.write_labels(tmp_path / "empty.txt", [])
+    assert layout.read_labels(tmp_path / "empty.txt") == []
 
 
 @pytest.mark.parametrize(
@@ -127,64 +127,64 @@ def test_labels_malformed_names_file_and_line(tmp_path, bad, what):
     path = tmp_path / "0000000004.txt"
     path.write_text("Car 1.5 1.8 4.5 10 -5 -0.4 0.25\n\n" + bad)
     with pytest.raises(DatasetFormatError, match=rf"0000000004\.txt, line 3: .*{what}") as info:
-        L.read_labels(path)
+        layout.read_labels(path)
     assert info.value.line == 3 and info.value.path == path
 
 
 # ---------------------------------------------------------------------------------------------- LiDAR / oxts / timestamps
 def test_lidar_round_trip_and_truncation(tmp_path):
     pts = np.random.default_rng(1).normal(size=(5, 9)).astype(np.float32)
-    L.write_lidar(tmp_path / "p.bin", pts)
+    layout.write_lidar(tmp_path / "p.bin", pts)
     assert (tmp_path / "p.bin").stat().st_size == 5 * 36
-    back = L.read_lidar(tmp_path / "p.bin")
+    back = layout.read_lidar(tmp_path / "p.bin")
     assert back.dtype == np.float32
     np.testing.assert_array_equal(back, pts)
     (tmp_path / "t.bin").write_bytes((tmp_path / "p.bin").read_bytes()[:-4])
     with pytest.raises(DatasetFormatError, match=r"t\.bin.*multiple of 36"):
-        L.read_lidar(tmp_path / "t.bin")
+        layout.read_lidar(tmp_path / "t.bin")
     with pytest.raises(ValueError):
-        L.write_lidar(tmp_path / "x.bin", np.zeros((3, 4)))
+        layout.write_lidar(tmp_path / "x.bin", np.zeros((3, 4)))
 
 
 def test_oxts_first_line_only(tmp_path):
     values = [54.767812345678, -1.5712345678, 61.2, 0.01, -0.02, 1.57]
-    L.write_oxts(tmp_path / "o.txt", values)
-    np.testing.assert_array_equal(L.read_oxts(tmp_path / "o.txt"), values)
+    layout.write_oxts(tmp_path / "o.txt", values)
+    np.testing.assert_array_equal(layout.read_oxts(tmp_path / "o.txt"), values)
     (tmp_path / "two.txt").write_text("1 2 3 4 5 6\n7 8\n")
-    np.testing.assert_array_equal(L.read_oxts(tmp_path / "two.txt"), [1, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(layout.read_oxts(tmp_path / "two.txt"), [1, 2, 3, 4, 5, 6])
     (tmp_path / "bad.txt").write_text("1 2 3 4 5\n")
     with pytest.raises(DatasetFormatError, match=r"bad\.txt, line 1: .*6 floats"):
-        L.read_oxts(tmp_path / "bad.txt")
+        layout.read_oxts(tmp_path / "bad.txt")
 
 
 def test_timestamps_round_trip(tmp_path):
     lines = ["2023-05-01 12:00:00.000001", "2023-05-01 12:00:00.066667"]
-    L.write_timestamps(tmp_path / "t.txt", lines)
+    layout.write_timestamps(tmp_path / "t.txt", lines)
     assert (tmp_path / "t.txt").read_text().count("\n") == 2
-    assert L.read_timestamps(tmp_path / "t.txt") == lines
+    assert layout.read_timestamps(tmp_path / "t.txt") == lines
     with pytest.raises(ValueError):
-        L.write_timestamps(tmp_path / "t.txt", ["a\nb"])
+        layout.write_timestamps(tmp_path / "t.txt", ["a\nb"])
 
 
 def test_dataformat_files_describe_fields(tmp_path):
     for modality, word in (("labels", "yaw"), ("ouster_points", "reflectivity"), ("oxts", "lat")):
-        L.write_dataformat(tmp_path / f"{modality}.txt", modality)
+        layout.write_dataformat(tmp_path / f"{modality}.txt", modality)
         assert word in (tmp_path / f"{modality}.txt").read_text()
     with pytest.raises(ValueError):
-        L.write_dataformat(tmp_path / "i.txt", "image")
+        layout.write_dataformat(tmp_path / "i.txt", "image")
 
 
 # ---------------------------------------------------------------------------------------------- split pickle
 def test_split_round_trip_like_reference(tmp_path):
-    train, val = L.contiguous_split(16407, 11510, 1640)
+    train, val = layout.contiguous_split(16407, 11510, 1640)
     assert len(train) == 14767 and len(val) == 1640
     assert val[0] == 11510 and val[-1] == 13149 and 11509 in train and 13150 in train
-    L.write_split(tmp_path / "s.pkl", train, val)
+    layout.write_split(tmp_path / "s.pkl", train, val)
     raw = (tmp_path / "s.pkl").read_bytes()
     assert raw[:2] == b"\x80\x04"  # protocol 4 like the shipped file
     obj = pickle.loads(raw)
     assert set(obj) == {"train_indices", "test_indices"} and obj["train_indices"].dtype == np.int64
-    split = L.read_split(tmp_path / "s.pkl")
+    split = layout.read_split(tmp_path / "s.pkl")
     np.testing.assert_array_equal(split["train_indices"], train)
     np.testing.assert_array_equal(split["test_indices"], val)
 
@@ -193,7 +193,7 @@ def test_split_reads_protocol_2_and_5_arrays(tmp_path):
     # numpy reconstructs arrays differently per protocol (_reconstruct vs _frombuffer); protocol 5 must work too.
     obj = {"train_indices": np.array([0, 1, 4]), "test_indices": np.array([2, 3], dtype=np.int32)}
     (tmp_path / "p5.pkl").write_bytes(pickle.dumps(obj, protocol=5))
-    split = L.read_split(tmp_path / "p5.pkl")
+    split = layout.read_split(tmp_path / "p5.pkl")
     np.testing.assert_array_equal(split["test_indices"], [2, 3])
     assert split["test_indices"].dtype == np.int64
 
@@ -211,7 +211,7 @@ def test_split_refuses_code_execution(tmp_path):
     payload = {"train_indices": _Evil(marker), "test_indices": np.arange(3)}
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps(payload, protocol=4))
     with pytest.raises(DatasetFormatError, match=r"evil\.pkl.*refusing global .*system"):
-        L.read_split(tmp_path / "evil.pkl")
+        layout.read_split(tmp_path / "evil.pkl")
     assert not marker.exists()
 
 
@@ -222,7 +222,7 @@ def test_split_refuses_builtins_eval(tmp_path):
 
     (tmp_path / "e.pkl").write_bytes(pickle.dumps(Eval(), protocol=4))
     with pytest.raises(DatasetFormatError, match="refusing global builtins.eval"):
-        L.read_split(tmp_path / "e.pkl")
+        layout.read_split(tmp_path / "e.pkl")
 
 
 @pytest.mark.parametrize(
@@ -241,66 +241,69 @@ def test_split_refuses_builtins_eval(tmp_path):
 def test_split_validation(tmp_path, obj, what):
     (tmp_path / "s.pkl").write_bytes(pickle.dumps(obj, protocol=4))
     with pytest.raises(DatasetFormatError, match=what):
-        L.read_split(tmp_path / "s.pkl")
+        layout.read_split(tmp_path / "s.pkl")
 
 
 def test_contiguous_split_bounds():
-    train, val = L.contiguous_split(10, 7, 3)
+    train, val = layout.contiguous_split(10, 7, 3)
     np.testing.assert_array_equal(val, [7, 8, 9])
     np.testing.assert_array_equal(train, np.arange(7))
     with pytest.raises(ValueError):
-        L.contiguous_split(10, 8, 3)
+        layout.contiguous_split(10, 8, 3)
 
 
 # ---------------------------------------------------------------------------------------------- os1 / md5
 def test_os1_round_trip_and_validation(tmp_path):
-    meta = L.default_os1_metadata()
+    meta = layout.default_os1_metadata()
     fmt = meta["data_format"]
     assert fmt["pixels_per_column"] == 128 and fmt["columns_per_frame"] == 2048
     assert len(fmt["pixel_shift_by_row"]) == 128
-    L.write_os1(tmp_path / "os1.json", meta)
-    assert L.read_os1(tmp_path / "os1.json") == meta
+    layout.write_os1(tmp_path / "os1.json", meta)
+    assert layout.read_os1(tmp_path / "os1.json") == meta
     fmt["pixel_shift_by_row"] = fmt["pixel_shift_by_row"][:5]
-    L.write_os1(tmp_path / "bad.json", meta)
+    layout.write_os1(tmp_path / "bad.json", meta)
     with pytest.raises(DatasetFormatError, match=r"bad\.json.*pixel_shift_by_row"):
-        L.read_os1(tmp_path / "bad.json")
+        layout.read_os1(tmp_path / "bad.json")
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(DatasetFormatError, match="JSON"):
-        L.read_os1(tmp_path / "broken.json")
+        layout.read_os1(tmp_path / "broken.json")
 
 
 def test_md5sums_detects_changes(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "a" / "x.txt").write_text("hello")
     (tmp_path / "y.bin").write_bytes(b"\x00\x01")
-    path = L.write_md5sums(tmp_path)
-    sums = L.read_md5sums(path)
-    assert sums == {"a/x.txt": "5d41402abc4b2a76b9719d911017c592", "y.bin": L.file_md5(tmp_path / "y.bin")}
-    assert L.check_md5sums(tmp_path) == []
+    path = layout.write_md5sums(tmp_path)
+    sums = layout.read_md5sums(path)
+    assert sums == {
+        "a/x.txt": "5d41402abc4b2a76b9719d911017c592",
+        "y.bin": layout.file_md5(tmp_path / "y.bin"),
+    }
+    assert layout.check_md5sums(tmp_path) == []
     (tmp_path / "a" / "x.txt").write_text("hellO")
     (tmp_path / "y.bin").unlink()
-    assert sorted(L.check_md5sums(tmp_path)) == ["a/x.txt", "y.bin"]
+    assert sorted(layout.check_md5sums(tmp_path)) == ["a/x.txt", "y.bin"]
 
 
 def test_md5sums_parses_md5sum_binary_marker(tmp_path):
     (tmp_path / "m.txt").write_text("5D41402ABC4B2A76B9719D911017C592 *./a/x.txt\n")
-    assert L.read_md5sums(tmp_path / "m.txt") == {"a/x.txt": "5d41402abc4b2a76b9719d911017c592"}
+    assert layout.read_md5sums(tmp_path / "m.txt") == {"a/x.txt": "5d41402abc4b2a76b9719d911017c592"}
     (tmp_path / "bad.txt").write_text("nothex  a\n")
     with pytest.raises(DatasetFormatError, match=r"bad\.txt, line 1"):
-        L.read_md5sums(tmp_path / "bad.txt")
+        layout.read_md5sums(tmp_path / "bad.txt")
 
 
 # ---------------------------------------------------------------------------------------------- check_layout
 def test_check_layout_accepts_valid_tree(tmp_path):
     write_dataset(tmp_path, n_frames=5, lidar=True, oxts=True)
-    stems = L.check_layout(tmp_path, require_lidar=True, require_oxts=True)
-    assert stems == [L.stem(k) for k in range(5)]
-    assert L.check_md5sums(tmp_path) == []
+    stems = layout.check_layout(tmp_path, require_lidar=True, require_oxts=True)
+    assert stems == [layout.stem(k) for k in range(5)]
+    assert layout.check_md5sums(tmp_path) == []
 
 
 def test_check_layout_missing_root_mentions_how_to_get_data(tmp_path):
     with pytest.raises(DatasetLayoutError) as info:
-        L.check_layout(tmp_path / "nope")
+        layout.check_layout(tmp_path / "nope")
     msg = str(info.value)
     assert "nope" in msg and "python -m bev360.data download" in msg and "python -m bev360.data synth" in msg
     assert "labels/" in msg  # the expected tree is shown
@@ -308,57 +311,57 @@ def test_check_layout_missing_root_mentions_how_to_get_data(tmp_path):
 
 def test_check_layout_missing_split(tmp_path):
     write_dataset(tmp_path, n_frames=3, val=(0, 1))
-    L.Layout(tmp_path).split_path().unlink()
+    layout.Layout(tmp_path).split_path().unlink()
     with pytest.raises(DatasetLayoutError, match="dataset_indices.pkl"):
-        L.check_layout(tmp_path)
-    assert len(L.check_layout(tmp_path, require_split=False)) == 3
+        layout.check_layout(tmp_path)
+    assert len(layout.check_layout(tmp_path, require_split=False)) == 3
 
 
 def test_check_layout_timestamp_count_mismatch(tmp_path):
     write_dataset(tmp_path, n_frames=3, val=(0, 1))
-    lay = L.Layout(tmp_path)
-    L.write_timestamps(lay.timestamps_path("labels"), ["a", "b"])
+    lay = layout.Layout(tmp_path)
+    layout.write_timestamps(lay.timestamps_path("labels"), ["a", "b"])
     with pytest.raises(
         DatasetLayoutError, match=r"image/timestamps.txt: 3 lines.*labels/timestamps.txt: 2 lines"
     ):
-        L.check_layout(tmp_path)
+        layout.check_layout(tmp_path)
 
 
 def test_check_layout_missing_label_file(tmp_path):
     write_dataset(tmp_path, n_frames=4, val=(0, 1))
-    L.Layout(tmp_path).label_path(L.stem(2)).unlink()
+    layout.Layout(tmp_path).label_path(layout.stem(2)).unlink()
     with pytest.raises(DatasetLayoutError, match=r"1 of 4 frames .* no labels file.*0000000002\.txt"):
-        L.check_layout(tmp_path)
+        layout.check_layout(tmp_path)
 
 
 def test_check_layout_requires_lidar_only_when_asked(tmp_path):
     write_dataset(tmp_path, n_frames=3, val=(0, 1))
-    assert len(L.check_layout(tmp_path)) == 3
+    assert len(layout.check_layout(tmp_path)) == 3
     with pytest.raises(DatasetLayoutError, match="ouster_points"):
-        L.check_layout(tmp_path, require_lidar=True)
+        layout.check_layout(tmp_path, require_lidar=True)
     with pytest.raises(DatasetLayoutError, match="oxts"):
-        L.check_layout(tmp_path, require_oxts=True)
+        layout.check_layout(tmp_path, require_oxts=True)
 
 
 def test_check_layout_split_out_of_range(tmp_path):
     write_dataset(tmp_path, n_frames=4, val=(0, 1))
-    L.write_split(L.Layout(tmp_path).split_path(), [0, 1, 2], [7])
+    layout.write_split(layout.Layout(tmp_path).split_path(), [0, 1, 2], [7])
     with pytest.raises(DatasetLayoutError, match=r"test_indices refers to frame position 7 but only 4"):
-        L.check_layout(tmp_path)
+        layout.check_layout(tmp_path)
 
 
 def test_check_layout_no_frames_of_version(tmp_path):
     write_dataset(tmp_path, n_frames=3, val=(0, 1))
     with pytest.raises(DatasetLayoutError, match="no frames of version 'extended'"):
-        L.check_layout(tmp_path, version="extended")
+        layout.check_layout(tmp_path, version="extended")
 
 
 def test_write_md5sums_with_relative_root(tmp_path, monkeypatch):
-    from bev360.data import layout as L
+    from bev360.data import layout
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "rel" / "set" / "image").mkdir(parents=True)
     (tmp_path / "rel" / "set" / "image" / "a.txt").write_text("x")
-    md5 = L.write_md5sums(Path("rel/set"))
-    assert L.read_md5sums(md5) == {"image/a.txt": "9dd4e461268c8034f5c8564e155c67a6"}
-    assert L.check_md5sums(Path("rel/set")) == []
+    md5 = layout.write_md5sums(Path("rel/set"))
+    assert layout.read_md5sums(md5) == {"image/a.txt": "9dd4e461268c8034f5c8564e155c67a6"}
+    assert layout.check_md5sums(Path("rel/set")) == []

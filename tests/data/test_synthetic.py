@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data import synthetic as S
 from bev360.data.dataset import Dur360BEVDataset
 from bev360.data.errors import DatasetLayoutError
@@ -177,8 +177,8 @@ def test_lidar_sweep_hits_the_scene():
     assert (rings == np.arange(128)[:, None]).all()  # row-major: ring by ring
     # Staggered order: destaggering by pixel_shift_by_row (docs/reference.md#lidar-images) aligns the beams'
     # azimuths.
-    shifts = np.asarray(L.default_os1_metadata()["data_format"]["pixel_shift_by_row"])
-    rays = S.lidar_rays(L.default_os1_metadata()).reshape(128, 2048, 3)
+    shifts = np.asarray(layout.default_os1_metadata()["data_format"]["pixel_shift_by_row"])
+    rays = S.lidar_rays(layout.default_os1_metadata()).reshape(128, 2048, 3)
     v = np.arange(2048)
     destaggered = np.stack([rays[u, (v - shifts[u]) % 2048] for u in range(128)])
     az = np.arctan2(destaggered[..., 1], destaggered[..., 0])
@@ -278,8 +278,9 @@ def test_reference_size_set_gives_the_pinned_bytes(full_res_set: Path):
 def test_synth_verify_dataset_round_trip(full_res_set: Path):
     report = verify(full_res_set)
     assert report.ok, report.format()
-    assert not L.Layout(full_res_set).modality_dir("ouster_points").exists()  # camera-only: no LiDAR folder
-    split = L.read_split(L.Layout(full_res_set).split_path())
+    # camera-only: no LiDAR folder
+    assert not layout.Layout(full_res_set).modality_dir("ouster_points").exists()
+    split = layout.read_split(layout.Layout(full_res_set).split_path())
     assert split["test_indices"].tolist() == [4]  # one contiguous block at 70 % of the frames
     train, val = Dur360BEVDataset(full_res_set, "train"), Dur360BEVDataset(full_res_set, "val")
     assert (len(train), len(val)) == (5, 1)
@@ -298,17 +299,17 @@ def test_synth_verify_dataset_round_trip(full_res_set: Path):
 
 
 def test_stored_png_is_the_raw_arrangement_of_the_rendered_frame(full_res_set: Path):
-    layout = L.Layout(full_res_set)
+    tree = layout.Layout(full_res_set)
     upright, _ = S.render_frame(S.frame_scene(0, 3))
-    raw = L.read_image(layout.image_path(L.stem(3)))
+    raw = layout.read_image(tree.image_path(layout.stem(3)))
     assert not np.array_equal(raw, upright)  # stored as the camera does, not upright
     np.testing.assert_array_equal(raw_to_upright(raw), upright)
     item = Dur360BEVDataset(full_res_set, "all")[3]
     np.testing.assert_array_equal(
         np.round(item["image"].permute(1, 2, 0).numpy() * 255).astype(np.uint8), upright
     )
-    assert L.read_labels(layout.label_path(L.stem(3))) == S.frame_scene(0, 3).labels()
-    assert L.read_oxts(layout.oxts_path(L.stem(3))).shape == (6,)
+    assert layout.read_labels(tree.label_path(layout.stem(3))) == S.frame_scene(0, 3).labels()
+    assert layout.read_oxts(tree.oxts_path(layout.stem(3))).shape == (6,)
 
 
 def test_same_seed_same_bytes_any_workers_different_seed_differs(tmp_path: Path):
@@ -332,18 +333,18 @@ def test_progress_counts_the_frames_workers_finish_and_is_silent_when_off(tmp_pa
 
 def test_resume_rewrites_only_missing_frames(tmp_path: Path):
     root = S.generate(tmp_path / "r", 5, seed=1, image_size=SMALL, progress=False)
-    layout = L.Layout(root)
-    frames = [p for m in ("image", "labels", "oxts") for p in sorted(layout.data_dir(m).iterdir())]
+    tree = layout.Layout(root)
+    frames = [p for m in ("image", "labels", "oxts") for p in sorted(tree.data_dir(m).iterdir())]
     before = {
         p: (p.stat().st_mtime_ns, p.stat().st_ino, hashlib.md5(p.read_bytes()).hexdigest()) for p in frames
     }
-    victim = layout.image_path(L.stem(2))
+    victim = tree.image_path(layout.stem(2))
     victim.unlink()
-    (layout.data_dir("labels") / ".tmp-123-0000000004.txt").write_text("half a file")  # an interrupted write
+    (tree.data_dir("labels") / ".tmp-123-0000000004.txt").write_text("half a file")  # an interrupted write
     assert not S.is_complete(root, 5)
     S.generate(root, 5, seed=1, image_size=SMALL, progress=False)
     assert S.is_complete(root, 5)
-    assert not list(layout.data_dir("labels").glob(".tmp-*"))
+    assert not list(tree.data_dir("labels").glob(".tmp-*"))
     for p, (mtime, ino, digest) in before.items():
         assert hashlib.md5(p.read_bytes()).hexdigest() == digest
         if p != victim:
@@ -353,7 +354,7 @@ def test_resume_rewrites_only_missing_frames(tmp_path: Path):
 
 def test_existing_set_of_another_seed_or_size_is_refused(tmp_path: Path):
     root = S.generate(tmp_path / "s", 3, seed=0, image_size=SMALL, progress=False)
-    L.Layout(root).image_path(L.stem(1)).unlink()
+    layout.Layout(root).image_path(layout.stem(1)).unlink()
     with pytest.raises(DatasetLayoutError, match="seed=5"):
         S.generate(root, 3, seed=5, image_size=SMALL, progress=False)
     with pytest.raises(DatasetLayoutError, match="--frames 3"):
@@ -367,21 +368,21 @@ def test_existing_set_of_another_seed_or_size_is_refused(tmp_path: Path):
 def test_ensure_default_generates_only_when_needed(tmp_path: Path):
     root = tmp_path / "d"
     S.ensure_default(root, frames=3, seed=0, image_size=SMALL, progress=False)
-    md5_file = L.Layout(root).md5_path()
+    md5_file = layout.Layout(root).md5_path()
     stamp = md5_file.stat().st_mtime_ns
     S.ensure_default(root, frames=3, seed=0, image_size=SMALL, progress=False)
     assert md5_file.stat().st_mtime_ns == stamp  # complete: nothing rewritten
-    L.Layout(root).oxts_path(L.stem(0)).write_text("1 2 3 4 5 6\n")  # corrupt one file
+    layout.Layout(root).oxts_path(layout.stem(0)).write_text("1 2 3 4 5 6\n")  # corrupt one file
     S.ensure_default(root, frames=3, seed=0, image_size=SMALL, progress=False)
     assert S.is_complete(root, 3)
 
 
 def test_lidar_layout(tmp_path: Path):
     root = S.generate(tmp_path / "l", 2, seed=0, lidar=True, image_size=SMALL, progress=False)
-    layout = L.Layout(root)
-    assert L.check_layout(root, require_lidar=True) == [L.stem(0), L.stem(1)]
-    assert len(L.read_timestamps(layout.timestamps_path("ouster_points"))) == 2
-    assert L.read_lidar(layout.lidar_path(L.stem(1))).shape == (262144, 9)
-    assert layout.dataformat_path("ouster_points").is_file() and verify(root).ok
+    tree = layout.Layout(root)
+    assert layout.check_layout(root, require_lidar=True) == [layout.stem(0), layout.stem(1)]
+    assert len(layout.read_timestamps(tree.timestamps_path("ouster_points"))) == 2
+    assert layout.read_lidar(tree.lidar_path(layout.stem(1))).shape == (262144, 9)
+    assert tree.dataformat_path("ouster_points").is_file() and verify(root).ok
     with pytest.raises(DatasetLayoutError, match="--lidar"):
         S.generate(root, 2, seed=0, lidar=False, image_size=SMALL, progress=False)

@@ -11,7 +11,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.errors import DatasetDownloadError, DatasetLayoutError
 
 
@@ -56,7 +56,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
               f"{len(dataset)} frames", file=sys.stderr)  # fmt: skip
         return 1
     item = dataset[args.index]
-    labels = L.read_labels(dataset.layout.label_path(item["stem"]))
+    labels = layout.read_labels(dataset.layout.label_path(item["stem"]))
     picture = show_sample(item, labels=labels)
     path = save_png(args.out, picture)
     print(
@@ -101,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="check layout, frame counts, timestamps, split and md5 sums")
     p.add_argument("root", help="dataset root")
-    p.add_argument("--version", default="initial", choices=L.VERSIONS)
+    p.add_argument("--version", default="initial", choices=layout.VERSIONS)
     p.add_argument("--no-md5", action="store_true", help="skip the md5 check (fast)")
     p.set_defaults(func=_cmd_verify)
 
@@ -110,14 +110,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=int, default=0, help="item index within --split (default 0)")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--split", default="all", choices=("train", "val", "all"))
-    p.add_argument("--version", default="initial", choices=L.VERSIONS)
+    p.add_argument("--version", default="initial", choices=layout.VERSIONS)
     p.add_argument("--target-mode", default="legacy", choices=("legacy", "exact"))
     p.set_defaults(func=_cmd_show)
 
     p = sub.add_parser("download", help="download a release from Hugging Face, then verify it")
-    p.add_argument("version_pos", nargs="?", choices=L.VERSIONS, metavar="VERSION", help="same as --version")
     p.add_argument(
-        "--version", choices=L.VERSIONS, default=None, help="initial (default), extended or complete"
+        "version_pos", nargs="?", choices=layout.VERSIONS, metavar="VERSION", help="same as --version"
+    )
+    p.add_argument(
+        "--version", choices=layout.VERSIONS, default=None, help="initial (default), extended or complete"
     )
     p.add_argument("--out", required=True, help="folder to download and extract into")
     p.add_argument("--token", default=None, help="Hugging Face token (default: HF_TOKEN or the cached login)")

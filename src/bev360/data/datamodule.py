@@ -11,22 +11,22 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import lightning as pl
+import lightning as L
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Sampler
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.dataset import Dur360BEVDataset, collate_bev
 from bev360.geometry.grid import BEVGrid
 
 
 def _is_dataset(root: Path, version: str) -> bool:
-    layout = L.Layout(root)
-    folder = layout.data_dir("image")
-    return folder.is_dir() and layout.split_path(version).is_file() and any(folder.glob("*.png"))
+    tree = layout.Layout(root)
+    folder = tree.data_dir("image")
+    return folder.is_dir() and tree.split_path(version).is_file() and any(folder.glob("*.png"))
 
 
-class Dur360BEVDataModule(pl.LightningDataModule):
+class Dur360BEVDataModule(L.LightningDataModule):
     """Train and validation loaders of one dataset root; can generate a synthetic root on first use."""
 
     def __init__(
@@ -79,11 +79,11 @@ class Dur360BEVDataModule(pl.LightningDataModule):
         """Generate the synthetic dataset into ``root`` when asked to and nothing is there yet."""
         if self.synthetic is None or _is_dataset(self.root, self.version):
             return
-        layout = L.Layout(self.root)
-        ours = [layout.modality_dir(m) for m in L.MODALITIES] + [layout.metadata_dir()]
+        tree = layout.Layout(self.root)
+        ours = [tree.modality_dir(m) for m in layout.MODALITIES] + [tree.metadata_dir()]
         # A partial tree is an interrupted generation, which generate() resumes; anything else is not ours to fill.
         if self.root.exists() and any(self.root.iterdir()) and not any(p.is_dir() for p in ours):
-            raise L.DatasetLayoutError(
+            raise layout.DatasetLayoutError(
                 f"{self.root} is not empty but holds no {self.version!r} dataset; refusing to generate synthetic "
                 "data into it. Delete it or point root at an empty or new folder",
                 self.root,

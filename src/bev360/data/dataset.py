@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.images import raw_to_upright
 from bev360.data.targets import CLASS_GROUPS, MODES, class_boxes, rasterize_labels
 from bev360.geometry.grid import BEVGrid
@@ -42,7 +42,7 @@ def _as_image_size(image_size: Sequence[int] | None) -> tuple[int, int] | None:
     size = tuple(int(v) for v in image_size)
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"image_size must be (height, width) with positive values, got {image_size}")
-    return size  # type: ignore[return-value]
+    return size
 
 
 class Dur360BEVDataset(Dataset):
@@ -76,8 +76,8 @@ class Dur360BEVDataset(Dataset):
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
-        if version not in L.VERSIONS:
-            raise ValueError(f"unknown dataset version {version!r}; expected one of {L.VERSIONS}")
+        if version not in layout.VERSIONS:
+            raise ValueError(f"unknown dataset version {version!r}; expected one of {layout.VERSIONS}")
         if target_mode not in MODES:
             raise ValueError(f"unknown target_mode {target_mode!r}; expected one of {MODES}")
         self.classes = tuple(classes)
@@ -86,7 +86,7 @@ class Dur360BEVDataset(Dataset):
             raise ValueError(
                 f"classes must be distinct groups from {tuple(CLASS_GROUPS)}, got {self.classes}"
             )
-        self.layout = L.Layout(root)
+        self.layout = layout.Layout(root)
         self.split, self.version = split, version
         self.load_lidar, self.load_oxts = bool(load_lidar), bool(load_oxts)
         self.target_mode = target_mode
@@ -95,7 +95,7 @@ class Dur360BEVDataset(Dataset):
         self.cache = bool(cache)
         self._items: dict[int, dict[str, Any]] = {}
 
-        self.stems = L.check_layout(
+        self.stems = layout.check_layout(
             self.layout.root,
             version,
             require_lidar=self.load_lidar,
@@ -106,9 +106,9 @@ class Dur360BEVDataset(Dataset):
             self.indices = np.arange(len(self.stems), dtype=np.int64)
         else:
             split_path = self.layout.split_path(version)
-            self.indices = L.read_split(split_path)[_SPLIT_KEY[split]]
+            self.indices = layout.read_split(split_path)[_SPLIT_KEY[split]]
             if self.indices.size and self.indices.max() >= len(self.stems):
-                raise L.DatasetLayoutError(
+                raise layout.DatasetLayoutError(
                     f"{split_path}: {_SPLIT_KEY[split]} index {int(self.indices.max())} is out of range for "
                     f"{len(self.stems)} frames",
                     self.layout.root,
@@ -119,7 +119,7 @@ class Dur360BEVDataset(Dataset):
 
     def _load_image(self, stem: str) -> torch.Tensor:
         """(3, H, W) uint8, upright, resized to ``image_size``."""
-        img = raw_to_upright(L.read_image(self.layout.image_path(stem)))
+        img = raw_to_upright(layout.read_image(self.layout.image_path(stem)))
         if self.image_size is not None:
             h, w = self.image_size
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
@@ -140,7 +140,7 @@ class Dur360BEVDataset(Dataset):
     def _load(self, index: int) -> dict[str, Any]:
         """Frame ``index`` of the sorted stems, image still uint8."""
         stem = self.stems[index]
-        objects = L.read_labels(self.layout.label_path(stem))
+        objects = layout.read_labels(self.layout.label_path(stem))
         targets = rasterize_labels(objects, mode=self.target_mode, classes=self.classes, grid=self.grid)
         item: dict[str, Any] = {
             "image": self._load_image(stem),
@@ -152,9 +152,9 @@ class Dur360BEVDataset(Dataset):
             "index": index,
         }
         if self.load_lidar:
-            item["points"] = torch.from_numpy(L.read_lidar(self.layout.lidar_path(stem)))
+            item["points"] = torch.from_numpy(layout.read_lidar(self.layout.lidar_path(stem)))
         if self.load_oxts:
-            item["oxts"] = torch.from_numpy(L.read_oxts(self.layout.oxts_path(stem)))
+            item["oxts"] = torch.from_numpy(layout.read_oxts(self.layout.oxts_path(stem)))
         return item
 
     def __repr__(self) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.errors import DatasetDownloadError, UnsafeArchiveError
 
 DEFAULT_REPO_ID = "TomEeee/Dur360BEV"
@@ -87,8 +87,8 @@ def download(
     keep_archives: bool = False,
 ) -> Path:
     """Download, verify, join and extract one release into ``out``; returns the dataset root."""
-    if version not in L.VERSIONS:
-        raise ValueError(f"unknown dataset version {version!r}; expected one of {L.VERSIONS}")
+    if version not in layout.VERSIONS:
+        raise ValueError(f"unknown dataset version {version!r}; expected one of {layout.VERSIONS}")
     out = Path(out)
     if version == "complete":
         initial = download(
@@ -117,7 +117,7 @@ def download(
             archive.unlink()
         shutil.rmtree(out / "archives", ignore_errors=True)
     root = _find_dataset_root(extracted)
-    L.check_layout(root, version)
+    layout.check_layout(root, version)
     return root
 
 
@@ -132,14 +132,14 @@ def check_parts_md5(parts: Sequence[str | Path], md5_file_or_dict: str | Path | 
     if isinstance(md5_file_or_dict, Mapping):
         expected = {Path(k).name: v.lower() for k, v in md5_file_or_dict.items()}
     else:
-        expected = {Path(k).name: v for k, v in L.read_md5sums(md5_file_or_dict).items()}
+        expected = {Path(k).name: v for k, v in layout.read_md5sums(md5_file_or_dict).items()}
     problems = []
     for part in map(Path, parts):
         if part.name not in expected:
             problems.append(f"{part.name}: no checksum listed")
         elif not part.is_file():
             problems.append(f"{part.name}: missing")
-        elif (digest := L.file_md5(part)) != expected[part.name]:
+        elif (digest := layout.file_md5(part)) != expected[part.name]:
             problems.append(f"{part.name}: md5 {digest}, expected {expected[part.name]}")
     if problems:
         raise DatasetDownloadError(
@@ -216,7 +216,7 @@ def safe_extract(tar_path: str | Path, out_dir: str | Path) -> Path:
 # ---------------------------------------------------------------------------------------------- merge
 def _copy_or_move(src: Path, dst: Path, move: bool) -> None:
     if dst.exists():
-        if L.file_md5(src) != L.file_md5(dst):
+        if layout.file_md5(src) != layout.file_md5(dst):
             raise DatasetDownloadError(
                 f"merge conflict: {dst} already exists with different content than {src}"
             )
@@ -232,11 +232,11 @@ def merge_datasets(
     initial_root: str | Path, extended_root: str | Path, out_root: str | Path, move: bool = False
 ) -> Path:
     """Build the ``complete`` release in ``out_root`` from the initial and extended roots; returns ``out_root``."""
-    src_i, src_e, out = L.Layout(initial_root), L.Layout(extended_root), L.Layout(out_root)
-    stems_i = L.check_layout(src_i.root, "initial")
-    stems_e = L.check_layout(src_e.root, "extended")
-    split_i = L.read_split(src_i.split_path("initial"))
-    split_e = L.read_split(src_e.split_path("extended"))
+    src_i, src_e, out = layout.Layout(initial_root), layout.Layout(extended_root), layout.Layout(out_root)
+    stems_i = layout.check_layout(src_i.root, "initial")
+    stems_e = layout.check_layout(src_e.root, "extended")
+    split_i = layout.read_split(src_i.split_path("initial"))
+    split_e = layout.read_split(src_e.split_path("extended"))
     offset = int(max(split_i["train_indices"].max(initial=-1), split_i["test_indices"].max(initial=-1))) + 1
     if offset != len(stems_i):
         # In the complete listing extended frames sit after all initial ones, so the offset must equal that count.
@@ -247,20 +247,20 @@ def merge_datasets(
     same_as_initial = out.root.resolve() == src_i.root.resolve() if out.root.exists() else False
 
     timestamps = {}
-    for modality in L.MODALITIES:
+    for modality in layout.MODALITIES:
         has = [src.timestamps_path(modality).is_file() for src in (src_i, src_e)]
         if any(has) and not all(has):
             raise DatasetDownloadError(
                 f"only one of the two releases has {modality}/timestamps.txt; cannot merge"
             )
         if all(has):
-            timestamps[modality] = L.read_timestamps(src_i.timestamps_path(modality)) + L.read_timestamps(
-                src_e.timestamps_path(modality)
-            )
+            timestamps[modality] = layout.read_timestamps(
+                src_i.timestamps_path(modality)
+            ) + layout.read_timestamps(src_e.timestamps_path(modality))
     for src, stems in ((src_i, stems_i), (src_e, stems_e)):
         if src is src_i and same_as_initial:
             continue
-        for modality in L.MODALITIES:
+        for modality in layout.MODALITIES:
             if not src.data_dir(modality).is_dir():
                 continue
             for s in stems:
@@ -269,7 +269,7 @@ def merge_datasets(
                     _copy_or_move(path, out.frame_path(modality, s), move)
     for modality, lines in timestamps.items():
         # Real newlines (reference bug: docs/reference.md#quirk-merge-writes-literal-newline).
-        L.write_timestamps(out.timestamps_path(modality), lines)
+        layout.write_timestamps(out.timestamps_path(modality), lines)
     for modality in ("labels", "ouster_points", "oxts"):
         fmt = src_i.dataformat_path(modality)
         if fmt.is_file() and not same_as_initial:
@@ -280,7 +280,7 @@ def merge_datasets(
             if path.is_file():
                 shutil.copy2(path, out.metadata_dir() / path.name)
     shutil.copy2(src_e.split_path("extended"), out.split_path("extended"))
-    L.write_split(
+    layout.write_split(
         out.split_path("complete"),
         np.concatenate((split_i["train_indices"], split_e["train_indices"] + offset)),
         np.concatenate((split_i["test_indices"], split_e["test_indices"] + offset)),
@@ -290,15 +290,15 @@ def merge_datasets(
     entries: dict[str, str] = {}
     for src in (src_e, src_i):
         if src.md5_path().is_file():
-            entries.update(L.read_md5sums(src.md5_path()))
+            entries.update(layout.read_md5sums(src.md5_path()))
     rewritten = [out.timestamps_path(m) for m in timestamps] + [
         out.split_path("extended"),
         out.split_path("complete"),
     ]
     for path in rewritten:
-        entries[path.relative_to(out.root).as_posix()] = L.file_md5(path)
+        entries[path.relative_to(out.root).as_posix()] = layout.file_md5(path)
     out.md5_path().write_text(
         "".join(f"{d}  {rel}\n" for rel, d in sorted(entries.items())), encoding="utf-8"
     )
-    L.check_layout(out.root, "complete")
+    layout.check_layout(out.root, "complete")
     return out.root

@@ -196,7 +196,7 @@ class Layout:
         return [n[:STEM_DIGITS] for n in sorted(names)]
 
 
-def _ensure_parent(path: Path) -> Path:
+def _ensure_parent(path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return path

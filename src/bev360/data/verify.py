@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.errors import DatasetLayoutError
 
 __all__ = ["VerifyReport", "verify"]
@@ -61,10 +61,10 @@ class VerifyReport:
 
 
 def _frame_names(folder: Path, modality: str, prefix: str | None) -> set[str]:
-    ext = L.EXTENSIONS[modality]
-    n = L.STEM_DIGITS + len(ext)
+    ext = layout.EXTENSIONS[modality]
+    n = layout.STEM_DIGITS + len(ext)
     return {
-        name[: L.STEM_DIGITS]
+        name[: layout.STEM_DIGITS]
         for name in os.listdir(folder)
         if name.endswith(ext) and len(name) == n and (prefix is None or name.startswith(prefix))
     }
@@ -75,17 +75,17 @@ def _examples(items: list[str]) -> str:
     return ", ".join(items[:_SHOW]) + more
 
 
-def _check_modalities(layout: L.Layout, report: VerifyReport, prefix: str | None) -> list[str]:
+def _check_modalities(tree: layout.Layout, report: VerifyReport, prefix: str | None) -> list[str]:
     """Table rows and per-modality problems; returns the image stems (sorted)."""
-    image_dir = layout.data_dir("image")
+    image_dir = tree.data_dir("image")
     stems = sorted(_frame_names(image_dir, "image", prefix)) if image_dir.is_dir() else []
     if not image_dir.is_dir():
         report.problems.append(f"missing folder {image_dir} (every dataset needs image/data/*.png)")
     elif not stems:
         report.problems.append(f"no frames of version {report.version!r} in {image_dir}")
     counts: dict[str, int] = {}
-    for modality in L.MODALITIES:
-        mdir, data = layout.modality_dir(modality), layout.data_dir(modality)
+    for modality in layout.MODALITIES:
+        mdir, data = tree.modality_dir(modality), tree.data_dir(modality)
         optional = modality in ("ouster_points", "oxts")
         if not mdir.is_dir():
             if not optional:
@@ -95,24 +95,24 @@ def _check_modalities(layout: L.Layout, report: VerifyReport, prefix: str | None
         names = _frame_names(data, modality, prefix) if data.is_dir() else set()
         if not data.is_dir():
             report.problems.append(f"missing folder {data}")
-        ts_path = layout.timestamps_path(modality)
+        ts_path = tree.timestamps_path(modality)
         if ts_path.is_file():
-            counts[modality] = len(L.read_timestamps(ts_path))
+            counts[modality] = len(layout.read_timestamps(ts_path))
             ts = str(counts[modality])
         else:
             ts = "MISSING"
             report.problems.append(f"missing file {ts_path}")
         if modality == "image":
             fmt = "-"
-        elif layout.dataformat_path(modality).is_file():
+        elif tree.dataformat_path(modality).is_file():
             fmt = "yes"
         else:
             fmt = "MISSING"
-            report.problems.append(f"missing file {layout.dataformat_path(modality)}")
+            report.problems.append(f"missing file {tree.dataformat_path(modality)}")
         missing = sorted(set(stems) - names)
         extra = sorted(names - set(stems))
         if missing and modality != "image":
-            ext = L.EXTENSIONS[modality]
+            ext = layout.EXTENSIONS[modality]
             report.problems.append(
                 f"{len(missing)} of {len(stems)} frames have no {modality} file: "
                 f"{_examples([str(data / (s + ext)) for s in missing])}"
@@ -139,13 +139,13 @@ def _check_modalities(layout: L.Layout, report: VerifyReport, prefix: str | None
     return stems
 
 
-def _check_split(layout: L.Layout, report: VerifyReport, n_frames: int) -> None:
-    path = layout.split_path(report.version)
+def _check_split(tree: layout.Layout, report: VerifyReport, n_frames: int) -> None:
+    path = tree.split_path(report.version)
     if not path.is_file():
         report.problems.append(f"missing split file {path}")
         return
     try:
-        split = L.read_split(path)
+        split = layout.read_split(path)
     except DatasetLayoutError as err:
         report.problems.append(str(err).splitlines()[0])
         return
@@ -174,14 +174,14 @@ def _check_split(layout: L.Layout, report: VerifyReport, n_frames: int) -> None:
         )
 
 
-def _check_md5(layout: L.Layout, report: VerifyReport) -> None:
-    path = layout.md5_path()
+def _check_md5(tree: layout.Layout, report: VerifyReport) -> None:
+    path = tree.md5_path()
     if not path.is_file():
         report.notes.append(f"md5: {path.name} absent, checksums skipped")
         return
     try:
-        listed = L.read_md5sums(path)
-        bad = L.check_md5sums(layout.root)
+        listed = layout.read_md5sums(path)
+        bad = layout.check_md5sums(tree.root)
     except DatasetLayoutError as err:
         report.problems.append(str(err).splitlines()[0])
         return
@@ -195,25 +195,25 @@ def _check_md5(layout: L.Layout, report: VerifyReport) -> None:
 
 def verify(root: str | Path, version: str = "initial", check_md5: bool = True) -> VerifyReport:
     """Check a dataset root completely and return a report (``report.ok``, ``report.format()``)."""
-    layout = L.Layout(Path(root))
-    report = VerifyReport(layout.root, version)
-    prefix = L.version_prefix(version)
-    if not layout.root.is_dir():
-        report.problems.append(f"dataset root {layout.root} does not exist or is not a folder")
+    tree = layout.Layout(Path(root))
+    report = VerifyReport(tree.root, version)
+    prefix = layout.version_prefix(version)
+    if not tree.root.is_dir():
+        report.problems.append(f"dataset root {tree.root} does not exist or is not a folder")
         return report
-    stems = _check_modalities(layout, report, prefix)
+    stems = _check_modalities(tree, report, prefix)
     if stems:
-        _check_split(layout, report, len(stems))
-    if layout.data_dir("ouster_points").is_dir():
+        _check_split(tree, report, len(stems))
+    if tree.data_dir("ouster_points").is_dir():
         try:
-            L.read_os1(layout.os1_path())
+            layout.read_os1(tree.os1_path())
         except DatasetLayoutError as err:
             report.problems.append(str(err).splitlines()[0])
     if check_md5:
-        _check_md5(layout, report)
+        _check_md5(tree, report)
     if not report.problems:  # the dataset constructor's own check must agree with ours
         try:
-            L.check_layout(layout.root, version, require_lidar=layout.data_dir("ouster_points").is_dir())
+            layout.check_layout(tree.root, version, require_lidar=tree.data_dir("ouster_points").is_dir())
         except DatasetLayoutError as err:
             report.problems.append(f"layout check: {err.problem}")
     return report

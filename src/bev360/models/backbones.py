@@ -101,7 +101,7 @@ class Backbone(nn.Module):
         if spec.family == "efficientnet":
             self._truncate_efficientnet(body, drop_path_rate)
         self.body = body
-        self.channels: tuple[int, int] = tuple(body.feature_info.channels())  # type: ignore[assignment]
+        self.channels: tuple[int, int] = tuple(body.feature_info.channels())
         if self.channels != spec.channels:
             raise RuntimeError(f"timm {name} gave channels {self.channels}, expected {spec.channels}")
         mean, std = _stats(self.normalize)

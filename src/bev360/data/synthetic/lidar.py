@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.synthetic.render import RayBundle, cast, shade
 from bev360.data.synthetic.scene import Scene
 
@@ -51,7 +51,7 @@ def render_lidar(scene: Scene, os1: dict | None = None) -> np.ndarray:
     Misses (sky, beyond 120 m) have x = y = z = intensity = reflectivity = range = 0; like a real sensor
     they keep their ring, time and ambient values. Range is in millimetres (docs/reference.md#lidar-files).
     """
-    os1 = os1 or L.default_os1_metadata()
+    os1 = os1 or layout.default_os1_metadata()
     fmt = os1["data_format"]
     rows, cols = int(fmt["pixels_per_column"]), int(fmt["columns_per_frame"])
     key = (rows, cols, tuple(fmt["pixel_shift_by_row"]), tuple(os1.get("beam_altitude_angles", ())))

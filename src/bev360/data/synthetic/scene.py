@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bev360.data import layout as L
+from bev360.data import layout
 
 __all__ = [
     "Part",
@@ -77,7 +77,7 @@ class SceneObject:
     @property
     def is_vehicle(self) -> bool:
         """True for the classes merged into the benchmark's vehicle class."""
-        return self.cls in L.VEHICLE_CLASSES
+        return self.cls in layout.VEHICLE_CLASSES
 
 
 @dataclass(frozen=True)
@@ -139,9 +139,11 @@ class Scene:
         """z of the ground plane in the LiDAR frame (the camera sits ``camera_height`` above it)."""
         return -self.camera_height
 
-    def labels(self) -> list[L.LabelObject]:
+    def labels(self) -> list[layout.LabelObject]:
         """Label-file objects of this scene, in file order (labelled objects only)."""
-        return [L.LabelObject(o.cls, np.asarray(o.box, dtype=np.float64)) for o in self.objects if o.labelled]
+        return [
+            layout.LabelObject(o.cls, np.asarray(o.box, dtype=np.float64)) for o in self.objects if o.labelled
+        ]
 
     def vehicle_boxes(self) -> np.ndarray:
         """(N, 7) float32 boxes of the Car/Bus/Truck objects."""
@@ -207,7 +209,9 @@ def make_vehicle(
         box(cargo_x, 0.0, 1.00, height, cargo, width, second_colour or DEFAULT_CARGO)
         light_z0, light_z1 = 0.65, 0.85
     else:
-        raise ValueError(f"make_vehicle: unknown vehicle class {cls!r}; expected one of {L.VEHICLE_CLASSES}")
+        raise ValueError(
+            f"make_vehicle: unknown vehicle class {cls!r}; expected one of {layout.VEHICLE_CLASSES}"
+        )
     # Lights sit in the 3 cm the body leaves free at each end, so they stay inside the label box.
     for side in (-1.0, 1.0):
         front_x, rear_x = length / 2.0 - 0.015, -length / 2.0 + 0.015

@@ -26,7 +26,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from bev360.data import layout as L
+from bev360.data import layout
 from bev360.data.errors import DatasetLayoutError
 from bev360.data.images import raw_to_upright, upright_to_raw
 from bev360.data.synthetic.lidar import render_lidar
@@ -69,9 +69,9 @@ def _atomic(path: Path, write: Callable[..., object], *args: object) -> None:
             tmp.unlink()
 
 
-def _frame_paths(layout: L.Layout, s: str, lidar: bool) -> list[Path]:
-    paths = [layout.image_path(s), layout.label_path(s), layout.oxts_path(s)]
-    return paths + ([layout.lidar_path(s)] if lidar else [])
+def _frame_paths(tree: layout.Layout, s: str, lidar: bool) -> list[Path]:
+    paths = [tree.image_path(s), tree.label_path(s), tree.oxts_path(s)]
+    return paths + ([tree.lidar_path(s)] if lidar else [])
 
 
 def _png_size(path: Path) -> tuple[int, int] | None:
@@ -84,11 +84,11 @@ def _png_size(path: Path) -> tuple[int, int] | None:
 
 
 def _frame_missing(
-    layout: L.Layout, s: str, lidar: bool, image_size: tuple[int, int], n_points: int
+    tree: layout.Layout, s: str, lidar: bool, image_size: tuple[int, int], n_points: int
 ) -> list[str]:
     """Modalities of frame ``s`` whose file is absent or incomplete (header, size or parse checks)."""
     missing = []
-    for modality, path in zip(("image", "labels", "oxts", "ouster_points"), _frame_paths(layout, s, lidar)):
+    for modality, path in zip(("image", "labels", "oxts", "ouster_points"), _frame_paths(tree, s, lidar)):
         if not path.is_file() or path.stat().st_size == 0:
             missing.append(modality)
             continue
@@ -96,12 +96,12 @@ def _frame_missing(
             if modality == "image":
                 ok = _png_size(path) == tuple(image_size)
             elif modality == "labels":
-                ok = L.read_labels(path) is not None
+                ok = layout.read_labels(path) is not None
             elif modality == "oxts":
-                ok = L.read_oxts(path) is not None
+                ok = layout.read_oxts(path) is not None
             else:
-                ok = path.stat().st_size == n_points * 4 * len(L.LIDAR_FIELDS)
-        except L.DatasetFormatError:
+                ok = path.stat().st_size == n_points * 4 * len(layout.LIDAR_FIELDS)
+        except layout.DatasetFormatError:
             ok = False
         if not ok:
             missing.append(modality)
@@ -118,18 +118,18 @@ def _write_frame(
     root: str, seed: int, index: int, image_size: tuple[int, int], modalities: Sequence[str], os1: dict
 ) -> int:
     """Render frame ``index`` and write the files of ``modalities``; returns the index (worker entry point)."""
-    layout = L.Layout(Path(root))
-    s = L.stem(index)
+    tree = layout.Layout(Path(root))
+    s = layout.stem(index)
     scene = frame_scene(seed, index)
     if "image" in modalities:
         upright, _ = render_frame(scene, None, image_size)
-        _atomic(layout.image_path(s), L.write_image, upright_to_raw(upright))
+        _atomic(tree.image_path(s), layout.write_image, upright_to_raw(upright))
     if "labels" in modalities:
-        _atomic(layout.label_path(s), L.write_labels, scene.labels())
+        _atomic(tree.label_path(s), layout.write_labels, scene.labels())
     if "oxts" in modalities:
-        _atomic(layout.oxts_path(s), L.write_oxts, scene.oxts)
+        _atomic(tree.oxts_path(s), layout.write_oxts, scene.oxts)
     if "ouster_points" in modalities:
-        _atomic(layout.lidar_path(s), L.write_lidar, render_lidar(scene, os1))
+        _atomic(tree.lidar_path(s), layout.write_lidar, render_lidar(scene, os1))
     return index
 
 
@@ -167,38 +167,38 @@ def _frame_progress(enabled: bool) -> Progress:
 
 
 def _check_existing(
-    layout: L.Layout, frames: int, seed: int, lidar: bool, image_size: tuple[int, int]
+    tree: layout.Layout, frames: int, seed: int, lidar: bool, image_size: tuple[int, int]
 ) -> None:
     """Refuse to mix frames of a different set (seed, size, frame count, LiDAR) into an existing folder."""
-    root = layout.root
-    if not layout.data_dir("image").is_dir():
+    root = tree.root
+    if not tree.data_dir("image").is_dir():
         return
-    stems = layout.list_stems("complete")
+    stems = tree.list_stems("complete")
     extra = [s for s in stems if int(s) >= frames]
     if extra:
         raise DatasetLayoutError(
-            f"{layout.data_dir('image')} already holds {len(stems)} frames (up to {extra[-1]}) but {frames} were "
+            f"{tree.data_dir('image')} already holds {len(stems)} frames (up to {extra[-1]}) but {frames} were "
             f"asked for; pass --frames {int(stems[-1]) + 1} or use a new --out folder",
             root,
             hint=False,
         )
     if (
         not lidar
-        and layout.data_dir("ouster_points").is_dir()
-        and any(layout.data_dir("ouster_points").iterdir())
+        and tree.data_dir("ouster_points").is_dir()
+        and any(tree.data_dir("ouster_points").iterdir())
     ):
         raise DatasetLayoutError(
-            f"{layout.data_dir('ouster_points')} holds LiDAR frames; regenerate with lidar=True (--lidar) or use a "
+            f"{tree.data_dir('ouster_points')} holds LiDAR frames; regenerate with lidar=True (--lidar) or use a "
             "new --out folder",
             root,
             hint=False,
         )
     # Re-render the first stored frame: a different seed, renderer or image size cannot give the same bytes.
     for s in stems:
-        path = layout.image_path(s)
+        path = tree.image_path(s)
         if _png_size(path) is None:
             continue
-        stored = L.read_image(path) if _png_size(path) == tuple(image_size) else None
+        stored = layout.read_image(path) if _png_size(path) == tuple(image_size) else None
         _, raw = _render_raw(seed, int(s), image_size)
         if stored is None or not np.array_equal(stored, raw):
             raise DatasetLayoutError(
@@ -212,16 +212,16 @@ def _check_existing(
 
 def is_complete(root: str | Path, frames: int | None = None, check_md5: bool = True) -> bool:
     """True when ``root`` is a finished synthetic set: layout valid, ``frames`` frames, md5sums matching."""
-    layout = L.Layout(Path(root))
+    tree = layout.Layout(Path(root))
     try:
-        stems = L.check_layout(
-            layout.root, "initial", require_lidar=layout.data_dir("ouster_points").is_dir()
+        stems = layout.check_layout(
+            tree.root, "initial", require_lidar=tree.data_dir("ouster_points").is_dir()
         )
         if frames is not None and len(stems) != frames:
             return False
-        if not layout.md5_path().is_file():
+        if not tree.md5_path().is_file():
             return False
-        return not (check_md5 and L.check_md5sums(layout.root))
+        return not (check_md5 and layout.check_md5sums(tree.root))
     except (DatasetLayoutError, OSError):
         return False
 
@@ -256,18 +256,18 @@ def generate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     root = Path(out)
-    layout = L.Layout(root)
-    _check_existing(layout, frames, seed, lidar, image_size)
-    for modality in L.MODALITIES:  # leftovers of an interrupted run
-        folder = layout.data_dir(modality)
+    tree = layout.Layout(root)
+    _check_existing(tree, frames, seed, lidar, image_size)
+    for modality in layout.MODALITIES:  # leftovers of an interrupted run
+        folder = tree.data_dir(modality)
         if folder.is_dir():
             for p in folder.glob(f"{_TMP_PREFIX}*"):
                 p.unlink()
-    os1 = L.default_os1_metadata()
+    os1 = layout.default_os1_metadata()
     n_points = int(os1["data_format"]["pixels_per_column"]) * int(os1["data_format"]["columns_per_frame"])
     jobs = []
     for i in range(frames):
-        missing = _frame_missing(layout, L.stem(i), lidar, image_size, n_points)
+        missing = _frame_missing(tree, layout.stem(i), lidar, image_size, n_points)
         if missing:
             jobs.append((str(root), seed, i, image_size, tuple(missing), os1))
     with _frame_progress(enabled=progress and bool(jobs)) as bar:
@@ -286,13 +286,13 @@ def generate(
 
     modalities = ["image", "labels", "oxts"] + (["ouster_points"] if lidar else [])
     for modality in modalities:
-        _atomic(layout.timestamps_path(modality), L.write_timestamps, _timestamps(frames, modality))
+        _atomic(tree.timestamps_path(modality), layout.write_timestamps, _timestamps(frames, modality))
         if modality != "image":
-            _atomic(layout.dataformat_path(modality), L.write_dataformat, modality)
-    train, test = L.contiguous_split(frames, *_val_block(frames, val_fraction))
-    _atomic(layout.split_path("initial"), L.write_split, train, test)
-    _atomic(layout.os1_path(), L.write_os1, os1)
-    L.write_md5sums(root.resolve())  # absolute: the md5 list is written relative to it
+            _atomic(tree.dataformat_path(modality), layout.write_dataformat, modality)
+    train, test = layout.contiguous_split(frames, *_val_block(frames, val_fraction))
+    _atomic(tree.split_path("initial"), layout.write_split, train, test)
+    _atomic(tree.os1_path(), layout.write_os1, os1)
+    layout.write_md5sums(root.resolve())  # absolute: the md5 list is written relative to it
     return root
 
 
@@ -311,5 +311,5 @@ def ensure_default(
 
 def read_back_upright(root: str | Path, index: int) -> np.ndarray:
     """Upright RGB frame of ``index`` as stored (raw PNG → ``raw_to_upright``), for checks and viewers."""
-    layout = L.Layout(Path(root))
-    return raw_to_upright(L.read_image(layout.image_path(L.stem(index))))
+    tree = layout.Layout(Path(root))
+    return raw_to_upright(layout.read_image(tree.image_path(layout.stem(index))))
