@@ -1,4 +1,7 @@
-"""Shared fixtures: the real Hydra config composed with small, fast overrides, and a tiny synthetic dataset."""
+"""Shared fixtures: the real Hydra config on a tiny synthetic dataset, a trained run, a PostgreSQL database.
+
+The helpers these fixtures use (and tests import directly) live in the ``helpers`` package next to this file.
+"""
 
 from __future__ import annotations
 
@@ -10,18 +13,8 @@ import pytest
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
-from bev360 import config
-
-#: Frame size of the tiny dataset (H, 2H, divisible by 16).
-TINY_IMAGE = (64, 128)
-#: 8 frames: 6 train, 2 held out (an even count, so 2-process DDP splits it without padding).
-TINY_FRAMES = 8
-#: A 40 × 40 grid at 2.5 m covers the same 100 m as the reference grid at 1/25 of the BEV cost.
-TINY_GRID = ["grid.rows=40", "grid.cols=40", "grid.resolution=2.5"]
-#: Pillar budgets that fit a 40 × 40 grid (the defaults need 2,500 cells).
-TINY_COARSE_FINE = ["model.sampler.n_coarse=400", "model.sampler.n_anchor=20", "model.sampler.n_fine=400"]
-
-ComposeFn = Callable[..., DictConfig]
+from helpers.config import TINY_FRAMES, TINY_IMAGE, TRAINED_RUN_OVERRIDES, compose_config
+from helpers.postgres import DEFAULT_PG_BIN, pg_bin_dir, postgres_server
 
 
 @pytest.fixture(scope="session")
@@ -36,35 +29,6 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def fast_overrides(dataset: Path, output_dir: Path, log_dir: Path) -> list[str]:
-    """Overrides that point a config at the tiny dataset and a temporary run dir and keep it cheap."""
-    return [
-        f"data.root={dataset}",
-        "data.synthetic=null",
-        f"data.image_size=[{TINY_IMAGE[0]},{TINY_IMAGE[1]}]",
-        "data.batch_size=2",
-        "data.num_workers=0",
-        "data.pin_memory=false",
-        "data.persistent_workers=false",
-        *TINY_GRID,
-        f"paths.output_dir={output_dir}",
-        f"paths.log_dir={log_dir}",
-        "trainer.enable_model_summary=false",
-    ]
-
-
-def compose_config(
-    config_name: str,
-    overrides: Sequence[str],
-    dataset: Path | None = None,
-    output_dir: Path | None = None,
-    log_dir: Path | None = None,
-) -> DictConfig:
-    """``bev360.config.compose_config`` with the fast overrides first when a dataset is given."""
-    base = fast_overrides(dataset, output_dir, log_dir) if dataset is not None else []
-    return config.compose_config(config_name, [*base, *overrides])
-
-
 @pytest.fixture
 def compose_fast(tmp_path: Path, tiny_dataset: Path) -> Iterator[Callable[..., DictConfig]]:
     """compose(overrides, config_name="train", run="run") → config on the tiny data, run dir tmp_path/<run>."""
@@ -74,16 +38,6 @@ def compose_fast(tmp_path: Path, tiny_dataset: Path) -> Iterator[Callable[..., D
 
     yield _compose
     GlobalHydra.instance().clear()
-
-
-#: One short training run shared by the eval and DDP tests: 1 epoch of 3 batches, dense sampler.
-TRAINED_RUN_OVERRIDES = [
-    "logger=csv",
-    "trainer.max_epochs=1",
-    "trainer.num_sanity_val_steps=0",
-    "trainer.log_every_n_steps=1",
-    "model.viz_every_n_val_steps=1",
-]
 
 
 @pytest.fixture(scope="session")
@@ -98,3 +52,16 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_dataset: Path) ->
     finally:
         GlobalHydra.instance().clear()
     return {"metrics": metrics, "summary": objects["summary"], "output_dir": tmp / "run", "tmp": tmp}
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """SQLAlchemy URL of a throw-away PostgreSQL database (skips when the server binaries are absent)."""
+    if pg_bin_dir() is None:
+        pytest.skip(
+            f"PostgreSQL server binaries not found (looked in $PG_BIN, {DEFAULT_PG_BIN}, PATH); "
+            "install them with `apt-get install postgresql` to run this test"
+        )
+    pytest.importorskip("psycopg2", reason="psycopg2 is needed for postgresql+psycopg2:// URLs")
+    with postgres_server() as url:
+        yield url

@@ -1,4 +1,5 @@
-"""Per-rank RNG streams and checkpointed states, warn-only determinism and the float32 matmul precision option."""
+"""Per-rank RNG streams and checkpointed states, warn-only determinism, the float32 matmul precision option
+and the BEV picture logged in validation."""
 
 from __future__ import annotations
 
@@ -19,11 +20,13 @@ from hydra.utils import instantiate
 from bev360.callbacks import (
     RNGStateCheckpoint,
     apply_float32_matmul_precision,
+    bev_picture,
     offset_rng_by_rank,
     rank_seed,
     relax_determinism,
 )
 from bev360.runs import seed_run
+from bev360.viz import BEV_BACKGROUND, FN_COLOUR, FP_COLOUR, TP_COLOUR
 
 
 def _draws() -> tuple[float, float, list[float]]:
@@ -173,3 +176,37 @@ def test_module_setup_applies_the_run_settings(compose_fast, torch_flags: None) 
     assert torch.get_float32_matmul_precision() == "highest"  # only fitting applies the precision
     model.setup("fit")
     assert torch.get_float32_matmul_precision() == "medium"
+
+
+# ---------------------------------------------------------------------------------------- BEV picture
+def test_bev_picture_colours_tp_fp_fn() -> None:
+    target = torch.zeros(8, 8)
+    logits = torch.full((8, 8), -5.0)
+    target[0, 0] = 1
+    logits[0, 0] = 5  # TP
+    logits[1, 1] = 5  # FP
+    target[7, 7] = 1  # FN
+    image = torch.rand(3, 16, 32)
+    pic = bev_picture(image, target, logits)
+    assert pic.dtype == np.uint8 and pic.shape == (8, 16 + 2 + 8 + 2 + 8 + 2 + 8, 3)
+    overlay = pic[:, -8:]
+    assert tuple(overlay[0, 0]) == TP_COLOUR and tuple(overlay[1, 1]) == FP_COLOUR
+    assert tuple(overlay[7, 7]) == FN_COLOUR and tuple(overlay[0, 7]) == BEV_BACKGROUND
+    gt_panel = pic[:, 18:26]
+    assert gt_panel[0, 0].tolist() == [255] * 3 and gt_panel[1, 1].tolist() == [0] * 3
+    prob_panel = pic[:, 28:36]
+    assert prob_panel[0, 0, 0] > 250 and prob_panel[7, 7, 0] < 5  # sigmoid(±5)
+    with pytest.raises(ValueError, match="equal"):
+        bev_picture(image, target, logits[:4])
+
+
+def test_rng_state_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -> None:
+    seed_run(3)
+    callback = RNGStateCheckpoint()
+    torch.save(callback.state_dict(), tmp_path / "rng.pt")
+    legacy = np.random  # the global NumPy generator is what seed_everything seeds and the callback keeps
+    expected = (random.random(), float(legacy.rand()), torch.rand(3))  # noqa: NPY002
+    random.random(), legacy.rand(), torch.rand(5)  # move on  # noqa: NPY002
+    callback.load_state_dict(torch.load(tmp_path / "rng.pt", weights_only=True))
+    got = (random.random(), float(legacy.rand()), torch.rand(3))  # noqa: NPY002
+    assert got[0] == expected[0] and got[1] == expected[1] and torch.equal(got[2], expected[2])

@@ -13,7 +13,7 @@ from omegaconf import MissingMandatoryValue, OmegaConf
 from bev360.geometry import BEVGrid
 from bev360.lit_module import BEVLitModule
 from bev360.runs import CONFIG_DIR, null_group_overrides, resolved_config
-from conftest import TINY_COARSE_FINE, TINY_GRID, compose_config
+from helpers.config import TINY_COARSE_FINE, TINY_GRID, compose_config
 
 BACKBONES = ("resnet101", "efficientnet_b4", "resnet18", "efficientnet_b0")
 SAMPLERS = {"dense": "DenseSampler", "coarse_fine": "CoarseFineSampler"}

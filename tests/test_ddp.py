@@ -21,7 +21,7 @@ from bev360.eval import evaluate
 from bev360.lit_module import CONFIG_KEY
 from bev360.metrics import RangeIoU
 from bev360.train import train
-from conftest import TINY_GRID, TINY_IMAGE, compose_config, fast_overrides
+from helpers.config import TINY_GRID, TINY_IMAGE, compose_config, fast_overrides
 
 # Two processes: ddp_spawn pickles the module into each; the trainer/ddp.yaml node with CPU hardware keys, as its
 # comment writes the recipe (sync_batchnorm stays as configured: its plugin leaves CPU batch norms per process).

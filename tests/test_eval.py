@@ -11,7 +11,7 @@ from hydra.core.global_hydra import GlobalHydra
 from bev360.eval import evaluate, load_checkpoint
 from bev360.lit_module import CONFIG_KEY
 from bev360.record import read_record
-from conftest import compose_config
+from helpers.config import compose_config
 
 
 @pytest.fixture

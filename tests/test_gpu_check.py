@@ -16,7 +16,7 @@ from rich.console import Console
 
 from bev360 import gpu_check
 from bev360.gpu_check import Step
-from conftest import compose_config
+from helpers.config import compose_config
 
 TIMING = {
     "fp32": {

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-import report_fixtures as fx
 from bev360.record import SCHEMA_VERSION
+from helpers import report_fixtures as fx
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "iou_dashboard.ipynb"
 

@@ -8,8 +8,7 @@ import torch
 import bev360.data
 from bev360.data import Dur360BEVDataModule, layout
 from bev360.data.errors import DatasetLayoutError
-
-from .helpers import write_dataset
+from helpers.data import write_dataset
 
 
 @pytest.fixture

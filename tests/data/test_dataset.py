@@ -5,8 +5,7 @@ import torch
 from bev360.data import Dur360BEVDataset, collate_bev, layout, raw_to_upright
 from bev360.data.errors import DatasetFormatError, DatasetLayoutError
 from bev360.data.targets import class_boxes, rasterize_labels
-
-from .helpers import frame_image, frame_objects, write_dataset
+from helpers.data import frame_image, frame_objects, write_dataset
 
 
 @pytest.fixture

@@ -7,8 +7,7 @@ import pytest
 from bev360.data import layout
 from bev360.data.download import check_parts_md5, join_parts, merge_datasets, safe_extract
 from bev360.data.errors import DatasetDownloadError, UnsafeArchiveError
-
-from .helpers import write_dataset
+from helpers.data import write_dataset
 
 
 def _tar_of(folder, dest, arcname="Dur360BEV_Dataset"):

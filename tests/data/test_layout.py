@@ -7,8 +7,7 @@ import pytest
 
 from bev360.data import layout
 from bev360.data.errors import DatasetFormatError, DatasetLayoutError
-
-from .helpers import frame_image, write_dataset
+from helpers.data import frame_image, write_dataset
 
 
 # ---------------------------------------------------------------------------------------------- naming / paths

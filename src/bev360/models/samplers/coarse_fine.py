@@ -464,7 +464,7 @@ class CoarseFineSampler(nn.Module):
         if mode == "dense":
             return self.heads(y.dense(), layout.mask())
         # Same computation as SparseHeads.forward (SubM 3×3, per-site LayerNorm, ReLU, 1×1), on active sites only;
-        # tests/models/test_coarse_fine.py checks the two agree.
+        # tests/models/samplers/test_coarse_fine.py checks the two agree.
         out = {}
         for name, head in self.heads.heads.items():
             h = submanifold_conv2d(y, head.conv.weight, None, mode="gather")

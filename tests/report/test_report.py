@@ -19,11 +19,11 @@ import cv2
 import numpy as np
 import pytest
 
-import report_fixtures as fx
 from bev360 import report as R
 from bev360.report.__main__ import main
+from helpers import report_fixtures as fx
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _run(tmp: Path, **fields) -> dict:

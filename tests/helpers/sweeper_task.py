@@ -1,4 +1,4 @@
-"""A Hydra app on the real conf/ whose task stands in for training: ``python -m sweeper_task hparams_search=...``.
+"""A Hydra app on the real conf/ whose task stands in for training: ``python -m helpers.sweeper_task ...``.
 
 Its objective is a smooth function of γ; it writes a run record as ``bev360.train`` does, reports to the running
 trial's pruner like ``TrialPruning`` after one "epoch", and fails on request (environment variables below).

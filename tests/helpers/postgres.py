@@ -1,8 +1,8 @@
 """A throw-away PostgreSQL cluster for tests: initdb in a temp dir, a free localhost port, torn down after use.
 
 PostgreSQL refuses to run as root, so under root the server commands run as the ``postgres`` system user on a
-directory owned by it. Tests that need the server use the ``postgres_url`` fixture; it skips (with the reason)
-only when the PostgreSQL binaries are not installed.
+directory owned by it. Tests that need the server use the ``postgres_url`` fixture of conftest.py; it skips (with
+the reason) only when the PostgreSQL binaries are not installed.
 """
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-
-import pytest
 
 #: Where Debian/Ubuntu's postgresql-15 package puts the server binaries; $PG_BIN overrides it.
 DEFAULT_PG_BIN = "/usr/lib/postgresql/15/bin"
@@ -120,16 +118,3 @@ def postgres_server(database: str = "optuna") -> Iterator[str]:
         if started:
             _run([str(bin_dir / "pg_ctl"), "-D", str(data_dir), "-m", "fast", "-w", "stop"], "pg_ctl stop")
         shutil.rmtree(base, ignore_errors=True)
-
-
-@pytest.fixture
-def postgres_url() -> Iterator[str]:
-    """SQLAlchemy URL of a throw-away PostgreSQL database (skips when the server binaries are absent)."""
-    if pg_bin_dir() is None:
-        pytest.skip(
-            f"PostgreSQL server binaries not found (looked in $PG_BIN, {DEFAULT_PG_BIN}, PATH); "
-            "install them with `apt-get install postgresql` to run this test"
-        )
-    pytest.importorskip("psycopg2", reason="psycopg2 is needed for postgresql+psycopg2:// URLs")
-    with postgres_server() as url:
-        yield url

@@ -1,4 +1,8 @@
-"""The Optuna study as a Hydra sweeper (``hparams_search=gamma_optuna``) and the study helpers it drives."""
+"""The Optuna study as a Hydra sweeper (``hparams_search=gamma_optuna``), run on a stand-in task and for real.
+
+The plugin lives in src/hydra_plugins/bev360_optuna_sweeper; its tests sit with the study (bev360.study) it drives,
+since a ``tests/hydra_plugins`` folder would put a second ``hydra_plugins`` package where Hydra scans for plugins.
+"""
 
 from __future__ import annotations
 
@@ -6,135 +10,22 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import optuna
 import pytest
-import torch
-from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
 from optuna.trial import TrialState
 
 from bev360.record import read_record
-from bev360.study import SearchSpace, SearchSpaceError, fail_dead_local_trials, open_storage, worker_tag
-from bev360.study.pruning import TrialPruning, active_trial
-from postgres import postgres_url  # noqa: F401  (pytest fixture)
-from sweeper_task import objective
+from bev360.study import open_storage
+from helpers.sweeper_task import objective
 
-TESTS_DIR = Path(__file__).resolve().parent
+TESTS_DIR = Path(__file__).resolve().parents[1]
 REPO = TESTS_DIR.parent
 ENQUEUED = [0.0, 5.0, 2.0, 1.0]  # conf/hparams_search/gamma_optuna.yaml
 
 
-# ------------------------------------------------------------------------------------------ search space
-def test_search_space_reads_hydra_sweep_syntax():
-    space = SearchSpace.parse(
-        {
-            "model.loss.gamma": "interval(0.0, 5.0)",
-            "model.optimizer.lr": "tag(log, interval(1e-5, 1e-2))",
-            "data.batch_size": "range(2, 8, 2)",
-            "backbone": "choice(resnet18, efficientnet_b0)",
-            "seed": "0,1,2",
-        },
-        ["debug=smoke", "model.loss.alpha=interval(0.25, 1.0)", "seed=7"],
-    )
-    d = space.distributions
-    assert d["model.loss.gamma"] == FloatDistribution(0.0, 5.0)
-    assert d["model.optimizer.lr"] == FloatDistribution(1e-5, 1e-2, log=True)
-    assert d["data.batch_size"] == IntDistribution(2, 8, step=2)
-    assert d["backbone"] == CategoricalDistribution(("resnet18", "efficientnet_b0"))
-    assert d["model.loss.alpha"] == FloatDistribution(0.25, 1.0)  # a sweep on the command line is searched
-    assert "seed" not in d and space.fixed == ("debug=smoke", "seed=7")  # a plain value fixes a searched key
-    assert space.overrides({**{k: 1 for k in d}, "model.loss.gamma": 0.1}) == [
-        "model.loss.gamma=0.1",
-        *(f"{k}=1" for k in d if k != "model.loss.gamma"),
-    ]
-    assert space.check_point({"model.loss.gamma": 2}, "enqueue[0]") == {"model.loss.gamma": 2.0}
-
-
-@pytest.mark.parametrize(
-    ("params", "arguments", "needle"),
-    [
-        ({}, ["debug=smoke"], "searches nothing"),
-        ({"x": "tag(exp, interval(0, 1))"}, [], "unknown tag"),
-        ({"x": "tag(log, interval(0.0, 1.0))"}, [], "low > 0"),
-        ({"x": "interval(0.0"}, [], "hydra.sweeper.params"),
-        ({"x": {"low": 0}}, [], "not a sweep expression"),
-    ],
-)
-def test_bad_search_space_names_the_key_and_the_fix(params, arguments, needle):
-    with pytest.raises(SearchSpaceError, match=needle):
-        SearchSpace.parse(params, arguments)
-
-
-def test_enqueued_points_are_checked_against_the_space():
-    space = SearchSpace.parse({"model.loss.gamma": "interval(0.0, 5.0)", "sampler": "dense,coarse_fine"})
-    with pytest.raises(SearchSpaceError, match=r"enqueue\[1\].*\[0.0, 5.0\]"):
-        space.check_point({"model.loss.gamma": 9.0}, "enqueue[1]")
-    with pytest.raises(SearchSpaceError, match="not searched"):
-        space.check_point({"model.loss.alpha": 1.0}, "enqueue[0]")
-    with pytest.raises(SearchSpaceError, match="not one of"):
-        space.check_point({"sampler": "sparse"}, "enqueue[0]")
-
-
-# ---------------------------------------------------------------------------------------- storage, trials
-def test_sqlite_refuses_several_workers_and_unknown_urls_are_explained(tmp_path):
-    with pytest.raises(ValueError, match="journal:"):
-        open_storage(f"sqlite:///{tmp_path}/s.db", workers=2)
-    with pytest.raises(ValueError, match="not a storage URL"):
-        open_storage("study.db")
-    assert isinstance(
-        open_storage(f"journal:{tmp_path}/j.journal", workers=2), optuna.storages.JournalStorage
-    )
-
-
-def test_dead_worker_trial_is_failed_so_it_does_not_count(tmp_path):
-    study = optuna.create_study(storage=f"sqlite:///{tmp_path}/s.db")
-    orphan, alive = study.ask(), study.ask()
-    dead = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
-    )
-    host = worker_tag().rpartition(":")[0]
-    orphan.set_user_attr("worker", f"{host}:{int(dead.stdout)}")
-    alive.set_user_attr("worker", worker_tag())
-    assert fail_dead_local_trials(study) == [orphan.number]
-    states = {t.number: t.state for t in study.trials}
-    assert states == {orphan.number: TrialState.FAIL, alive.number: TrialState.RUNNING}
-    assert "died" in study.trials[0].user_attrs["error"]
-
-
-def test_pruning_callback_prunes_a_trial_far_below_the_median():
-    study = optuna.create_study(direction="maximize", pruner=optuna.pruners.MedianPruner(1, 0))
-    dist = {"model.loss.gamma": FloatDistribution(0, 5)}
-    for value in (0.8, 0.9):
-        study.add_trial(
-            optuna.trial.create_trial(
-                params={"model.loss.gamma": 1.0},
-                distributions=dist,
-                value=value,
-                intermediate_values={0: value},
-            )
-        )
-    trainer = SimpleNamespace(sanity_checking=False, callback_metrics={"val/iou_100": torch.tensor(0.85)})
-    module = SimpleNamespace(current_epoch=0)
-    with pytest.raises(RuntimeError, match="running Optuna trial"):
-        TrialPruning()
-    good, bad = study.ask(), study.ask()
-    with active_trial(good):
-        TrialPruning("val/iou_100").on_validation_end(trainer, module)  # at the median: goes on
-    trainer.callback_metrics["val/iou_100"] = torch.tensor(0.01)
-    with active_trial(bad):
-        callback = TrialPruning("val/iou_100")
-        trainer.sanity_checking = True
-        callback.on_validation_end(trainer, module)  # sanity checks are not reported
-        assert study.trials[-1].intermediate_values == {}
-        trainer.sanity_checking = False
-        with pytest.raises(optuna.TrialPruned):
-            callback.on_validation_end(trainer, module)
-    assert study.trials[-1].intermediate_values == {0: pytest.approx(0.01)}
-
-
 # ----------------------------------------------------------------------------- the sweeper, stand-in task
-def run_study(tmp_path, *overrides, module="sweeper_task", env=None, study="s", storage=None):
+def run_study(tmp_path, *overrides, module="helpers.sweeper_task", env=None, study="s", storage=None):
     """Run ``python -m <module> hparams_search=gamma_optuna`` on a study in tmp_path; returns the process."""
     storage = storage or f"sqlite:///{tmp_path}/study.db"
     cmd = [sys.executable, "-m", module, "hparams_search=gamma_optuna", f"paths.log_dir={tmp_path}/logs"]
@@ -269,7 +160,7 @@ def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
 
 
 @pytest.mark.slow
-def test_two_workers_on_postgresql_run_every_trial_exactly_once(tmp_path, postgres_url):  # noqa: F811
+def test_two_workers_on_postgresql_run_every_trial_exactly_once(tmp_path, postgres_url):
     proc = run_study(
         tmp_path,
         "hydra.sweeper.n_trials=6",

@@ -1,0 +1,60 @@
+"""The real Hydra config composed with small, fast overrides: the tiny dataset's sizes and the compose wrapper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from bev360 import config
+
+#: Frame size of the tiny dataset (H, 2H, divisible by 16).
+TINY_IMAGE = (64, 128)
+#: 8 frames: 6 train, 2 held out (an even count, so 2-process DDP splits it without padding).
+TINY_FRAMES = 8
+#: A 40 × 40 grid at 2.5 m covers the same 100 m as the reference grid at 1/25 of the BEV cost.
+TINY_GRID = ["grid.rows=40", "grid.cols=40", "grid.resolution=2.5"]
+#: Pillar budgets that fit a 40 × 40 grid (the defaults need 2,500 cells).
+TINY_COARSE_FINE = ["model.sampler.n_coarse=400", "model.sampler.n_anchor=20", "model.sampler.n_fine=400"]
+
+ComposeFn = Callable[..., DictConfig]
+
+
+def fast_overrides(dataset: Path, output_dir: Path, log_dir: Path) -> list[str]:
+    """Overrides that point a config at the tiny dataset and a temporary run dir and keep it cheap."""
+    return [
+        f"data.root={dataset}",
+        "data.synthetic=null",
+        f"data.image_size=[{TINY_IMAGE[0]},{TINY_IMAGE[1]}]",
+        "data.batch_size=2",
+        "data.num_workers=0",
+        "data.pin_memory=false",
+        "data.persistent_workers=false",
+        *TINY_GRID,
+        f"paths.output_dir={output_dir}",
+        f"paths.log_dir={log_dir}",
+        "trainer.enable_model_summary=false",
+    ]
+
+
+def compose_config(
+    config_name: str,
+    overrides: Sequence[str],
+    dataset: Path | None = None,
+    output_dir: Path | None = None,
+    log_dir: Path | None = None,
+) -> DictConfig:
+    """``bev360.config.compose_config`` with the fast overrides first when a dataset is given."""
+    base = fast_overrides(dataset, output_dir, log_dir) if dataset is not None else []
+    return config.compose_config(config_name, [*base, *overrides])
+
+
+#: One short training run shared by the eval and DDP tests: 1 epoch of 3 batches, dense sampler.
+TRAINED_RUN_OVERRIDES = [
+    "logger=csv",
+    "trainer.max_epochs=1",
+    "trainer.num_sanity_val_steps=0",
+    "trainer.log_every_n_steps=1",
+    "model.viz_every_n_val_steps=1",
+]
