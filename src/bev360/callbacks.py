@@ -37,7 +37,7 @@ def bev_picture(image: Tensor, target: Tensor, logits: Tensor) -> np.ndarray:
             f"bev_picture: target {tuple(target.shape)} and logits {tuple(logits.shape)} must be equal (R, C)"
         )
     rows, cols = target.shape
-    frame = (image.clamp(0, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    frame: np.ndarray = (image.clamp(0, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     width = max(1, round(frame.shape[1] * rows / frame.shape[0]))
     frame = cv2.resize(frame, (width, rows), interpolation=cv2.INTER_AREA)
     gt = target.numpy() > 0.5

@@ -13,7 +13,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from bev360.lit_module import CONFIG_KEY
+from bev360.lit_module import CONFIG_KEY, BEVLitModule
 from bev360.record import RunRecord
 from bev360.runs import (
     CHOICES_KEY,
@@ -95,7 +95,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     run_cfg = run_config_for(cfg, checkpoint)
     seed = seed_run(cfg.get("seed"))
     datamodule: L.LightningDataModule = instantiate(run_cfg.data)
-    model: L.LightningModule = instantiate(run_cfg.model)
+    model: BEVLitModule = instantiate(run_cfg.model)
     try:
         model.load_state_dict(checkpoint["state_dict"])
     except (RuntimeError, KeyError) as err:
@@ -144,6 +144,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         bev_picture=None,
         metrics_json=str(Path(output_dir) / METRICS_FILE),
     )
+    assert record.metrics_json is not None  # set just above
     write_metrics(record.metrics_json, record)
     print_summary(record, title=f"bev360 eval of {Path(ckpt_path).name}")
     summary = record.to_dict()

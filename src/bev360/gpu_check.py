@@ -89,7 +89,7 @@ def plan(out: Path, python: str = sys.executable) -> list[Step]:
     for name, extra in trains:
         run = out / "runs" / name
         argv = [python, "-m", "bev360.train", *base, *extra, f"hydra.run.dir={run}"]
-        info = {"sampler": extra[0].split("=", 1)[1], "precision": extra[1].split("=", 1)[1]}
+        info: dict[str, Any] = {"sampler": extra[0].split("=", 1)[1], "precision": extra[1].split("=", 1)[1]}
         info["deterministic"] = "deterministic=true" in extra
         steps.append(Step(name, "train", argv, out / "logs" / f"{name}.log", run, info))
     for experiment in BENCH_EXPERIMENTS:
@@ -287,7 +287,7 @@ def _fmt(value: Any, spec: str) -> str:
 
 def train_rows(report: Mapping[str, Any]) -> list[tuple[str, ...]]:
     """Rows (run, sampler, precision, status, steps, IoU_100, wall s, non-deterministic warnings)."""
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for r in report["train"]:
         rows.append(
             (
@@ -306,7 +306,7 @@ def train_rows(report: Mapping[str, Any]) -> list[tuple[str, ...]]:
 
 def bench_rows(report: Mapping[str, Any]) -> list[tuple[str, ...]]:
     """Rows (preset, input, batch, precision, latency b1 ms, img/s, train step s, peak mem infer/train MB, status)."""
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for r in report["bench"]:
         timing = r.get("timing") or {}
         if not r.get("ok") or not timing:
@@ -334,7 +334,7 @@ def bench_rows(report: Mapping[str, Any]) -> list[tuple[str, ...]]:
 
 def parity_rows(report: Mapping[str, Any]) -> list[tuple[str, ...]]:
     """Rows (checkpoint, frames, max|logit|, max|Δ| fp32, max|Δ| bf16, IoU_100 CPU, GPU fp32, GPU bf16, status)."""
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for r in report["parity"]:
         rows.append(
             (
@@ -462,7 +462,8 @@ def run_check(
 
     # Leave the parity checks (about half a minute) room at the end of the budget.
     reserve = min(45.0, 0.1 * budget_s)
-    train, bench = [], []
+    train: list[dict[str, Any]] = []
+    bench: list[dict[str, Any]] = []
     for step in plan(out):
         record = runner(step, left() - reserve)
         (train if step.kind == "train" else bench).append(record)

@@ -58,6 +58,8 @@ class BEVLitModule(L.LightningModule):
         lattice_heights: the heights of the sampler's pillars; None → ``grid.heights``.
     """
 
+    val_best: Tensor
+
     def __init__(
         self,
         backbone: nn.Module,
@@ -160,12 +162,14 @@ class BEVLitModule(L.LightningModule):
         name = f"_{stage}_loss_mean"
         if name not in self._modules:
             self.add_module(name, MeanMetric().to(self.device))
-        return self._modules[name]
+        mean = self._modules[name]
+        assert isinstance(mean, MeanMetric)
+        return mean
 
     # ------------------------------------------------------------------ forward
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """(B, 3, H, W) in [0, 1] → dict(seg, center, offset, mask) on the BEV grid."""
-        if self.hparams.channels_last:
+        if self.hparams["channels_last"]:
             image = image.contiguous(memory_format=torch.channels_last)
         return self.net(image)
 
@@ -199,7 +203,7 @@ class BEVLitModule(L.LightningModule):
                 self.log(f"train/{key}", losses[key], batch_size=bs)
         loss = losses["loss"]
         accumulate = self.trainer.accumulate_grad_batches if self._trainer is not None else 1
-        if not self.hparams.divide_accumulated_loss and accumulate > 1:
+        if not self.hparams["divide_accumulated_loss"] and accumulate > 1:
             # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients
             # (docs/reference.md#quirk-accumulated-loss-not-divided).
             loss = loss * accumulate
@@ -207,7 +211,7 @@ class BEVLitModule(L.LightningModule):
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer: torch.optim.Optimizer) -> None:
         """Zero gradients before each accumulation window, unless ``zero_grad`` is False."""
-        if not self.hparams.zero_grad:
+        if not self.hparams["zero_grad"]:
             # The reference never zeroes: clipped gradients persist and add up across steps
             # (docs/reference.md#quirk-gradients-never-zeroed).
             return
@@ -223,7 +227,7 @@ class BEVLitModule(L.LightningModule):
         mean.update(losses["loss"].detach().float(), weight=bs)
         self.log("val/loss", mean, on_epoch=True, batch_size=bs)
         self.val_iou.update(out["seg"].float(), batch["bev_seg"])
-        every = self.hparams.viz_every_n_val_steps
+        every = self.hparams["viz_every_n_val_steps"]
         due = every > 0 and not self.trainer.sanity_checking and self._val_steps_seen % every == 0
         if not self.trainer.sanity_checking:
             self._val_steps_seen += 1
@@ -277,13 +281,15 @@ class BEVLitModule(L.LightningModule):
         """Complete the optimizer partial (network + loss weights) and the scheduler partial."""
         # trainer.model, not self: wrapped (FSDP/DDP) parameters are the ones to optimise
         # (docs/reference.md#optimizer-and-scheduler-partials).
-        params = [p for p in self.trainer.model.parameters() if p.requires_grad]
+        model = self.trainer.model
+        assert model is not None  # set by the trainer before configure_optimizers
+        params = [p for p in model.parameters() if p.requires_grad]
         optimizer = self._optimizer_factory(params=params)
         if self._scheduler_factory is None:
             return optimizer
         kwargs: dict[str, Any] = {}
         if _needs_total_steps(self._scheduler_factory):
-            extra = self.hparams.scheduler_extra_steps
+            extra = self.hparams["scheduler_extra_steps"]
             steps = self.trainer.estimated_stepping_batches
             if not (isinstance(steps, int) or float(steps).is_integer()) or steps <= 0:
                 raise ValueError(
@@ -301,7 +307,7 @@ class BEVLitModule(L.LightningModule):
             ) from err
         config: dict[str, Any] = {
             "scheduler": scheduler,
-            "interval": self.hparams.scheduler_interval,
+            "interval": self.hparams["scheduler_interval"],
             "frequency": 1,
         }
         if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
@@ -312,7 +318,7 @@ class BEVLitModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Store the resolved run config (plain dict) and, without ``zero_grad``, the persisting gradients."""
         checkpoint[CONFIG_KEY] = self.run_config
-        if not self.hparams.zero_grad:
+        if not self.hparams["zero_grad"]:
             checkpoint[_PERSISTENT_GRADS_KEY] = {
                 name: p.grad.detach().clone() for name, p in self.named_parameters() if p.grad is not None
             }

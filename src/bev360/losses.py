@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
+from typing import overload
 
 import torch
 import torch.nn.functional as F
@@ -25,6 +26,10 @@ def _check_same_shape(name: str, a: Tensor, b: Tensor, a_name: str, b_name: str)
         )
 
 
+@overload
+def _mask_weights(name: str, mask: Tensor, like: Tensor) -> Tensor: ...
+@overload
+def _mask_weights(name: str, mask: Tensor | None, like: Tensor) -> Tensor | None: ...
 def _mask_weights(name: str, mask: Tensor | None, like: Tensor) -> Tensor | None:
     """Float 0/1 weights broadcast to ``like``'s shape, or None when there is no mask."""
     if mask is None:
@@ -174,6 +179,11 @@ class BEVLoss(nn.Module):
     densified outputs (docs/reference.md#quirk-unmasked-coarse-fine-loss). An explicit ``mask`` argument to
     ``forward`` (e.g. a visibility mask) applies either way.
     """
+
+    # Registered in __init__ as parameters (learned_weights) or buffers; Parameter is a Tensor.
+    w_s: Tensor
+    w_c: Tensor
+    w_o: Tensor
 
     def __init__(
         self,

@@ -287,14 +287,16 @@ def _checked(name: str, kind: str, value: Any) -> Any:
         ):
             raise RecordError(f"`{name}` must be [height, width] in positive integers or null, got {value!r}")
         return [int(v) for v in value]
-    out = _number(name, value)
-    if kind == "fraction" and not 0.0 <= out <= 1.0:
-        raise RecordError(f"`{name}` = {out!r} is outside [0, 1]; write IoU as a fraction, not a percentage")
-    if kind == "positive" and out <= 0:
-        raise RecordError(f"`{name}` must be the positive parameter count in millions, got {out!r}")
-    if kind == "nonneg" and out < 0:
-        raise RecordError(f"`{name}` must be ≥ 0, got {out!r}")
-    return out
+    number = _number(name, value)
+    if kind == "fraction" and not 0.0 <= number <= 1.0:
+        raise RecordError(
+            f"`{name}` = {number!r} is outside [0, 1]; write IoU as a fraction, not a percentage"
+        )
+    if kind == "positive" and number <= 0:
+        raise RecordError(f"`{name}` must be the positive parameter count in millions, got {number!r}")
+    if kind == "nonneg" and number < 0:
+        raise RecordError(f"`{name}` must be ≥ 0, got {number!r}")
+    return number
 
 
 def read_record(path: str | os.PathLike[str], *, legacy: bool = True) -> RunRecord:

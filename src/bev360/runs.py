@@ -129,7 +129,7 @@ def _instantiate_dict(cfg: DictConfig | None, group: str, kind: type) -> list[An
             continue  # e.g. a key an experiment set to null to drop that entry
         obj = instantiate(node)
         if not isinstance(obj, kind):
-            raise TypeError(f"`{group}.{name}` built a {type(obj).__name__}, not a {kind.__name__}")
+            raise TypeError(f"`{group}.{name!s}` built a {type(obj).__name__}, not a {kind.__name__}")
         objects.append(obj)
     return objects
 

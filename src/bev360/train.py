@@ -6,7 +6,7 @@ import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
 import lightning as L
@@ -38,6 +38,9 @@ from bev360.runs import (
     write_metrics,
 )
 
+if TYPE_CHECKING:
+    from bev360.lit_module import BEVLitModule
+
 log = RankedLogger(__name__)
 
 
@@ -54,7 +57,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         cfg.seed = seed  # the seed actually used, also when drawn at random
     log.info(f"data <{cfg.data._target_}>, model <{cfg.model._target_}>, seed {seed}")
     datamodule: L.LightningDataModule = instantiate(cfg.data)
-    model: L.LightningModule = instantiate(cfg.model)
+    model: BEVLitModule = instantiate(cfg.model)
     # The resolved config plus the chosen group options, so eval can name the run's parts the same way.
     model.run_config = {**resolved_config(cfg), CHOICES_KEY: hydra_choices()}
 
@@ -91,6 +94,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     record = run_summary(
         cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start, checkpoints=paths
     )
+    assert record.metrics_json is not None  # run_summary always sets it
     write_metrics(record.metrics_json, record)
     publish_wandb_summary(loggers, record)
     if test_metrics or val_metrics:
@@ -127,7 +131,9 @@ def publish_wandb_summary(loggers: list, record: RunRecord) -> None:
 
     values = {f"final/{k}": v for k, v in record.headline(WANDB_SUMMARY_KEYS).items()}
     for logger in loggers:
-        if isinstance(logger, WandbLogger) and L.fabric.utilities.rank_zero.rank_zero_only.rank == 0:
+        # rank_zero_only.rank is set on the function at import time by lightning_utilities, not declared.
+        rank = L.fabric.utilities.rank_zero.rank_zero_only.rank  # type: ignore[attr-defined]
+        if isinstance(logger, WandbLogger) and rank == 0:
             logger.experiment.summary.update(values)
 
 
@@ -149,7 +155,9 @@ def run_summary(
     headline = {name: source.get(f"{stage}/{name}") for name in ("iou_100", "iou_50", "iou_20")}
     params_m = getattr(model, "params_m", None)
     choices = hydra_choices()
-    pictures = [c for c in trainer.callbacks if isinstance(c, BEVPictureLogger)]
+    # Trainer.callbacks is assigned by Lightning's callback connector in Trainer.__init__, not declared.
+    callbacks = trainer.callbacks  # type: ignore[attr-defined]
+    pictures = [c for c in callbacks if isinstance(c, BEVPictureLogger)]
     picture = pictures[0].last_path if pictures else None
     paths = dict(checkpoints or {})
     last, best = paths.get("checkpoint"), paths.get("best_checkpoint")
@@ -158,7 +166,9 @@ def run_summary(
         task_name=cfg.get("task_name"),
         experiment=choices.get("experiment"),
         stage=stage,
-        **headline,
+        iou_100=headline["iou_100"],
+        iou_50=headline["iou_50"],
+        iou_20=headline["iou_20"],
         params_m=params_m,
         eff_score=source.get(f"{stage}/eff_score"),
         val={k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},

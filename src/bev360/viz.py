@@ -116,9 +116,9 @@ def draw_boxes_fisheye(
     ends = np.array(BOX_EDGES)
     k = np.linspace(0.0, 1.0, samples_per_edge)[None, None, :, None]
     pts = corners[:, ends[:, 0], None] * (1 - k) + corners[:, ends[:, 1], None] * k  # (N, 12, S, 3)
-    uv = camera.project(torch.from_numpy(pts))
-    inside = camera.in_lens(uv).numpy()
-    uv = uv.numpy()
+    uv_t = camera.project(torch.from_numpy(pts))
+    inside = camera.in_lens(uv_t).numpy()
+    uv = uv_t.numpy()
     # Pixels from normalised coordinates with this image's own size (align_corners=False).
     px = ((uv[..., 0] + 1.0) * w - 1.0) / 2.0
     py = ((uv[..., 1] + 1.0) * h - 1.0) / 2.0
@@ -287,7 +287,8 @@ def show_sample(
         scale -= 1
     panel = bev_panel(item["bev_seg"], item["center"], item["offset"], vehicle, grid, scale=scale)
     if panel.shape[1] > w:  # a very small frame: shrink the panel to the frame width
-        panel = cv2.resize(panel, (w, max(1, round(panel.shape[0] * w / panel.shape[1]))), cv2.INTER_AREA)
+        # cv2's default (bilinear) interpolation: a third positional argument would be cv2.resize's `dst`.
+        panel = cv2.resize(panel, (w, max(1, round(panel.shape[0] * w / panel.shape[1]))))
     pad_total = w - panel.shape[1]
     pad = np.zeros((panel.shape[0], pad_total, 3), dtype=np.uint8)
     panel = np.concatenate((pad[:, : pad_total // 2], panel, pad[:, pad_total // 2 :]), axis=1)

@@ -64,7 +64,7 @@ class Dur360BEVDataModule(L.LightningDataModule):
         self.shuffle_train = bool(shuffle_train)
         self.drop_last = bool(drop_last)
         self.synthetic = None if synthetic is None else dict(synthetic)
-        self.dataset_kwargs = {
+        self.dataset_kwargs: dict[str, Any] = {
             "version": version,
             "target_mode": target_mode,
             "image_size": None if image_size is None else tuple(int(v) for v in image_size),

@@ -86,7 +86,7 @@ class Dur360BEVDataset(Dataset):
             raise ValueError(
                 f"classes must be distinct groups from {tuple(CLASS_GROUPS)}, got {self.classes}"
             )
-        self.layout = layout.Layout(root)
+        self.layout = layout.Layout(Path(root))
         self.split, self.version = split, version
         self.load_lidar, self.load_oxts = bool(load_lidar), bool(load_oxts)
         self.target_mode = target_mode

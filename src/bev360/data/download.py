@@ -149,19 +149,19 @@ def check_parts_md5(parts: Sequence[str | Path], md5_file_or_dict: str | Path | 
 
 def join_parts(parts: Sequence[str | Path], dest: str | Path) -> Path:
     """Concatenate split archive parts in suffix order into ``dest`` (streamed; written atomically)."""
-    parts = sorted((Path(p) for p in parts), key=_part_key)
+    paths = sorted((Path(p) for p in parts), key=_part_key)
     dest = Path(dest)
-    if not parts:
+    if not paths:
         raise DatasetDownloadError("join_parts got no parts")
-    missing = [str(p) for p in parts if not p.is_file()]
+    missing = [str(p) for p in paths if not p.is_file()]
     if missing:
         raise DatasetDownloadError(f"archive parts missing: {missing}")
-    if any(p.resolve() == dest.resolve() for p in parts):
+    if any(p.resolve() == dest.resolve() for p in paths):
         raise DatasetDownloadError(f"join destination {dest} is one of the parts")
     dest.parent.mkdir(parents=True, exist_ok=True)
     partial = dest.with_name(dest.name + ".partial")
     with open(partial, "wb") as out:
-        for part in parts:
+        for part in paths:
             with open(part, "rb") as src:
                 shutil.copyfileobj(src, out, length=8 << 20)
     os.replace(partial, dest)
@@ -232,7 +232,11 @@ def merge_datasets(
     initial_root: str | Path, extended_root: str | Path, out_root: str | Path, move: bool = False
 ) -> Path:
     """Build the ``complete`` release in ``out_root`` from the initial and extended roots; returns ``out_root``."""
-    src_i, src_e, out = layout.Layout(initial_root), layout.Layout(extended_root), layout.Layout(out_root)
+    src_i, src_e, out = (
+        layout.Layout(Path(initial_root)),
+        layout.Layout(Path(extended_root)),
+        layout.Layout(Path(out_root)),
+    )
     stems_i = layout.check_layout(src_i.root, "initial")
     stems_e = layout.check_layout(src_e.root, "extended")
     split_i = layout.read_split(src_i.split_path("initial"))

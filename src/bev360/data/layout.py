@@ -474,7 +474,9 @@ def read_split(path: str | Path) -> dict[str, np.ndarray]:
     return _validate_split(path, obj)
 
 
-def write_split(path: str | Path, train_indices: Sequence[int], test_indices: Sequence[int]) -> None:
+def write_split(
+    path: str | Path, train_indices: Sequence[int] | np.ndarray, test_indices: Sequence[int] | np.ndarray
+) -> None:
     """Write a split pickle like the reference file: protocol 4, dict of two int64 1-D arrays."""
     obj = {
         "train_indices": np.asarray(train_indices, dtype=np.int64).reshape(-1),
@@ -600,7 +602,7 @@ def check_layout(
 ) -> list[str]:
     """Validate a dataset root and return the sorted stems of ``version``; raises DatasetLayoutError."""
     _check_version(version)
-    layout = Layout(root)
+    layout = Layout(Path(root))
     if not layout.root.is_dir():
         raise DatasetLayoutError(f"dataset root {layout.root} does not exist or is not a folder", layout.root)
     required = (

@@ -9,11 +9,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 import timm
 import torch
 from timm.layers import DropPath
+from timm.models import FeatureInfo
 from torch import Tensor, nn
 
 #: Per-channel statistics of the Dur360BEV images used by the dense reference
@@ -76,6 +77,8 @@ class Backbone(nn.Module):
     """
 
     strides = (8, 16)
+    mean: Tensor
+    std: Tensor
 
     def __init__(
         self,
@@ -101,7 +104,7 @@ class Backbone(nn.Module):
         if spec.family == "efficientnet":
             self._truncate_efficientnet(body, drop_path_rate)
         self.body = body
-        self.channels: tuple[int, int] = tuple(body.feature_info.channels())
+        self.channels: tuple[int, int] = tuple(_feature_info(body).channels())
         if self.channels != spec.channels:
             raise RuntimeError(f"timm {name} gave channels {self.channels}, expected {spec.channels}")
         mean, std = _stats(self.normalize)
@@ -112,13 +115,16 @@ class Backbone(nn.Module):
 
     def _truncate_efficientnet(self, body: nn.Module, drop_path_rate: float) -> None:
         # timm builds all 7 stages and runs them; keep stem + stages 0–4 (the stride-16 stage is the last needed).
-        last = int(body.feature_info.module_name()[-1].split(".")[1])
-        body.blocks = body.blocks[: last + 1]
-        self._block_ends = [int(m.split(".")[1]) for m in body.feature_info.module_name()]
+        feature_info = _feature_info(body)
+        last = int(feature_info.module_name()[-1].split(".")[1])
+        blocks = body.blocks
+        assert isinstance(blocks, nn.Sequential)  # timm's EfficientNetFeatures: a Sequential of stages
+        body.blocks = blocks = blocks[: last + 1]
+        self._block_ends = [int(m.split(".")[1]) for m in feature_info.module_name()]
         for attr in ("conv_head", "bn2", "global_pool", "classifier"):
             if hasattr(body, attr):
                 delattr(body, attr)
-        kept = [blk for stage in body.blocks for blk in stage]
+        kept = [blk for stage in blocks for blk in cast(nn.Sequential, stage)]
         for i, blk in enumerate(kept):
             if not hasattr(blk, "drop_path"):
                 raise RuntimeError(
@@ -167,14 +173,22 @@ class Backbone(nn.Module):
         x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
         if self.family == "resnet":
             return list(self.body(x))
+        # timm's EfficientNetFeatures (nn.Module.__getattr__ types its submodules as Tensor | Module).
         body = self.body
-        x = body.bn1(body.conv_stem(x))
+        x = cast(nn.Module, body.bn1)(cast(nn.Module, body.conv_stem)(x))
         feats = []
-        for i, stage in enumerate(body.blocks):
+        for i, stage in enumerate(cast(nn.Sequential, body.blocks)):
             x = stage(x)
             if i in self._block_ends:
                 feats.append(x)
         return feats
+
+
+def _feature_info(body: nn.Module) -> FeatureInfo:
+    """The ``feature_info`` of a timm ``features_only`` model."""
+    info = body.feature_info
+    assert isinstance(info, FeatureInfo)
+    return info
 
 
 def _stats(normalize: str) -> tuple[tuple[float, ...], tuple[float, ...]]:

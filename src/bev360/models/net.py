@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +28,10 @@ class BEVNet(nn.Module):
             sampler's, docs/reference.md#quirk-flips-active-at-eval). Active in train and eval, as the reference.
     """
 
+    backbone: nn.Module
+    neck: nn.Module
+    sampler: nn.Module
+
     def __init__(
         self,
         backbone: nn.Module | Mapping,
@@ -43,25 +47,33 @@ class BEVNet(nn.Module):
         self.out_grid = out_grid if out_grid is not None else self.grid
         self.upsample = _upsample_factor(self.grid, self.out_grid)
         self.camera = camera if camera is not None else DualFisheyeCamera()
-        if not isinstance(backbone, nn.Module):
-            backbone = _instantiate(backbone)
-        if not hasattr(backbone, "channels"):
+        backbone_module: nn.Module = backbone if isinstance(backbone, nn.Module) else _instantiate(backbone)
+        if not hasattr(backbone_module, "channels"):
             raise TypeError(
-                f"BEVNet backbone {type(backbone).__name__} needs a `channels` (C8, C16) attribute"
+                f"BEVNet backbone {type(backbone_module).__name__} needs a `channels` (C8, C16) attribute"
             )
-        self.backbone = backbone
-        channels = tuple(backbone.channels)
+        self.backbone = backbone_module
+        # A plain attribute, not a submodule or buffer (which is all nn.Module.__getattr__'s typing knows).
+        channels = tuple(cast(Sequence[int], backbone_module.channels))
+        neck_module: nn.Module
         if neck is None:
-            neck = _sampler_class(sampler).default_neck(channels)
-        elif not isinstance(neck, nn.Module):
-            neck = neck(in_channels=channels)
-        self.neck = neck
-        if not hasattr(neck, "out_channels"):
-            raise TypeError(f"BEVNet neck {type(neck).__name__} needs an `out_channels` attribute")
-        if not isinstance(sampler, nn.Module):
-            sampler = sampler(in_channels=neck.out_channels, grid=self.grid, camera=self.camera)
-        self.sampler = sampler
-        self.rand_flip = bool(getattr(sampler, "bev_flips", False)) if rand_flip is None else bool(rand_flip)
+            neck_module = _sampler_class(sampler).default_neck(channels)
+        elif isinstance(neck, nn.Module):
+            neck_module = neck
+        else:
+            neck_module = neck(in_channels=channels)
+        self.neck = neck_module
+        if not hasattr(neck_module, "out_channels"):
+            raise TypeError(f"BEVNet neck {type(neck_module).__name__} needs an `out_channels` attribute")
+        sampler_module = (
+            sampler
+            if isinstance(sampler, nn.Module)
+            else sampler(in_channels=neck_module.out_channels, grid=self.grid, camera=self.camera)
+        )
+        self.sampler = sampler_module
+        self.rand_flip = (
+            bool(getattr(sampler_module, "bev_flips", False)) if rand_flip is None else bool(rand_flip)
+        )
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """(B, 3, H, W) in [0, 1], H and W divisible by 16 → dict(seg, center, offset, mask), each (B, ·, R, C)."""
@@ -125,21 +137,23 @@ def build_net(
     for key in ("backbone", "sampler"):
         if _get(model_cfg, key) is None:
             raise KeyError(f"model config lacks `model.{key}`; pick one with `{key}=...` on the command line")
-    if grid is not None and not isinstance(grid, BEVGrid):
-        grid = _instantiate(grid)
-    if camera is not None and not isinstance(camera, DualFisheyeCamera):
-        camera = _instantiate(camera)
-    grid = grid if grid is not None else BEVGrid()
+    out_grid: BEVGrid | None = (
+        _instantiate(grid) if grid is not None and not isinstance(grid, BEVGrid) else grid
+    )
+    cam: DualFisheyeCamera | None = (
+        _instantiate(camera) if camera is not None and not isinstance(camera, DualFisheyeCamera) else camera
+    )
+    out_grid = out_grid if out_grid is not None else BEVGrid()
     stride = _get(model_cfg, "lattice_stride")
-    lattice = grid.coarsened(1 if stride is None else stride, _get(model_cfg, "lattice_heights"))
+    lattice = out_grid.coarsened(1 if stride is None else stride, _get(model_cfg, "lattice_heights"))
     neck_cfg = _get(model_cfg, "neck")
     return BEVNet(
         backbone=_instantiate(_get(model_cfg, "backbone")),
         sampler=_instantiate(_get(model_cfg, "sampler")),
         neck=None if neck_cfg is None else _instantiate(neck_cfg),
         grid=lattice,
-        camera=camera,
-        out_grid=grid,
+        camera=cam,
+        out_grid=out_grid,
     )
 
 
@@ -153,7 +167,7 @@ def _instantiate(cfg: Any) -> Any:
     return instantiate(cfg)
 
 
-def _sampler_class(sampler: Any) -> type:
+def _sampler_class(sampler: Any) -> Any:
     """The class behind a sampler partial (``functools.partial.func``) or the callable itself."""
     cls = sampler.func if isinstance(sampler, functools.partial) else sampler
     if not hasattr(cls, "default_neck"):

@@ -329,7 +329,7 @@ def sparse_max_pool2d(
     """Sparse max-pool: output sites = windows holding an active site, value = max over the active ones."""
     out = x.layout.pooled(kernel_size, stride, padding)
     if _resolve_mode(mode, x.layout, dense_threshold) == "dense":
-        y = F.max_pool2d(x.dense(fill=float("-inf")), kernel_size, stride, padding)
+        y = F.max_pool2d(x.dense(fill=float("-inf")), _pair(kernel_size), _pair(stride), _pair(padding))
         return SparseMap.from_dense(y, out)
     src = x.layout.window_sources(out, kernel_size, stride, padding)
     # Every output window holds at least one active site, so -inf never survives the max.
@@ -440,8 +440,10 @@ class SparseInverseConv2d(nn.ConvTranspose2d):
 
     def forward(self, x: SparseMap, target: SparseLayout) -> SparseMap:  # type: ignore[override]
         """Coarse sparse features → features on ``target`` (the layout the matching pool started from)."""
+        padding = self.padding
+        assert not isinstance(padding, str)  # ConvTranspose2d rejects string padding
         return sparse_inverse_conv2d(
-            x, self.weight, target, self.stride, self.padding, self.bias, self.mode, self.dense_threshold
+            x, self.weight, target, self.stride, padding, self.bias, self.mode, self.dense_threshold
         )
 
 

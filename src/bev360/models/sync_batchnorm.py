@@ -58,7 +58,7 @@ class TimmSyncBatchNorm(TorchSyncBatchNorm):
 
     def __init__(self, enabled: bool = True) -> None:
         self.enabled = bool(enabled)
-        self._classes: dict[str, type[nn.Module]] = {}
+        self._classes: dict[str, type[_BatchNorm]] = {}
 
     def apply(self, model: nn.Module) -> nn.Module:
         """Convert every BatchNorm of ``model`` to its synchronised form (no-op when disabled or on CPU)."""

@@ -130,7 +130,9 @@ def picture_data_uri(path: str, max_side: int = PICTURE_MAX_SIDE) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def _pictures(records: Sequence[Mapping[str, Any]], limit: int, issues: list[dict]) -> list[dict[str, str]]:
+def _pictures(
+    records: Sequence[Mapping[str, Any]], limit: int, issues: list[dict[str, Any]]
+) -> list[dict[str, str]]:
     """Up to ``limit`` distinct BEV pictures as ``{uri, caption}``; unreadable ones are listed in ``issues``."""
     figures: list[dict[str, str]] = []
     seen: set[str] = set()
@@ -176,15 +178,15 @@ def render_html(
 ) -> Path:
     """Write the self-contained report page for ``runs`` and Optuna ``trials`` to ``out``; returns its path."""
     out = Path(out)
-    issues = [dict(i) for i in issues]
+    issue_list: list[dict[str, Any]] = [dict(i) for i in issues]
     records = unique_records(runs, trials)
     table = gamma_table(records)
     top = best_runs(records, top_k)
     top_ids = {id(r) for r in top}
-    pictures = _pictures(top + [r for r in records if id(r) not in top_ids], max_pictures, issues)
+    pictures = _pictures(top + [r for r in records if id(r) not in top_ids], max_pictures, issue_list)
     for r in records:
         if r.get("bev_picture_missing"):
-            issues.append(
+            issue_list.append(
                 {
                     "path": str(r["source"]),
                     "reason": f"bev_picture {r['bev_picture_missing']} not found",
@@ -200,7 +202,7 @@ def render_html(
             n_runs=len(runs),
             n_trials=len(trials),
             n_configs=len(table.configs),
-            n_skipped=sum(1 for i in issues if i["kind"] == "skipped"),
+            n_skipped=sum(1 for i in issue_list if i["kind"] == "skipped"),
             studies=studies,
             has_records=bool(records),
             stages=_recorded(records, "stage"),
@@ -213,7 +215,7 @@ def render_html(
             best=[dict(r, where=_where(r)) for r in top],
             trials=[dict(r, where=_where(r)) for r in trials],
             pictures=pictures,
-            issues=issues,
+            issues=issue_list,
         )
     )
     out.parent.mkdir(parents=True, exist_ok=True)

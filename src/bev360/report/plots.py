@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib as mpl
 from markupsafe import Markup, escape
@@ -20,11 +20,14 @@ from matplotlib.figure import Figure
 from bev360.report.records import IOU_KEYS
 from bev360.report.tables import RANGE_LABELS, GammaTable, config_key, config_label, configs_of
 
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType  # matplotlib >= 3.8
+
 #: Okabe-Ito: distinguishable for colour-blind readers and in greyscale print.
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#7F7F00", "#000000")
 #: Figure width in inches; SVG maps 72 pt to the inch and browsers draw a pt as 4/3 px, so about 420 px.
 WIDTH_IN = 4.4
-_STYLE = {
+_STYLE: dict[RcKeyType, Any] = {
     "font.size": 9,
     "axes.titlesize": 10,
     "axes.titleweight": "bold",

@@ -62,6 +62,7 @@ class SearchSpace:
                 distributions[key] = _distribution(key, override)
             else:
                 distributions.pop(key, None)  # a plain value on the command line fixes a searched key
+                assert override.input_line is not None  # parse_overrides keeps every override's text
                 fixed.append(override.input_line)
         if not distributions:
             raise SearchSpaceError(
@@ -72,13 +73,14 @@ class SearchSpace:
 
     def suggest(self, trial: optuna.Trial) -> dict[str, Any]:
         """Draw every searched key for ``trial`` (an enqueued trial gets its fixed values)."""
-        out = {}
+        out: dict[str, Any] = {}
         for name, dist in self.distributions.items():
             if isinstance(dist, FloatDistribution):
                 out[name] = trial.suggest_float(name, dist.low, dist.high, log=dist.log, step=dist.step)
             elif isinstance(dist, IntDistribution):
                 out[name] = trial.suggest_int(name, dist.low, dist.high, log=dist.log, step=dist.step)
             else:
+                assert isinstance(dist, CategoricalDistribution)
                 out[name] = trial.suggest_categorical(name, list(dist.choices))
         return out
 
@@ -103,6 +105,7 @@ class SearchSpace:
                     raise SearchSpaceError(f"{where}: {name}={value!r} is not one of {list(dist.choices)}")
                 out[name] = value
                 continue
+            assert isinstance(dist, FloatDistribution | IntDistribution)
             if (
                 isinstance(value, bool)
                 or not isinstance(value, int | float)
@@ -135,6 +138,7 @@ def _distribution(key: str, override: Any) -> BaseDistribution:
         raise SearchSpaceError(f"{key}: unknown tag(s) {unknown_tags}; the only tag understood is `log`")
     if isinstance(sweep, IntervalSweep):
         low, high = sweep.start, sweep.end
+        assert low is not None and high is not None  # the parser sets both ends of an interval
         if not (math.isfinite(low) and math.isfinite(high) and low <= high):
             raise SearchSpaceError(f"{key}: interval({low}, {high}) needs finite ends with low <= high")
         if log and low <= 0:
@@ -144,20 +148,22 @@ def _distribution(key: str, override: Any) -> BaseDistribution:
         return FloatDistribution(float(low), float(high), log=log)
     if isinstance(sweep, RangeSweep):
         start, stop, step = sweep.start, sweep.stop, sweep.step
+        assert start is not None and stop is not None  # the parser sets both ends of a range
         if step is None or step <= 0 or stop < start:
             raise SearchSpaceError(f"{key}: range({start}, {stop}, {step}) needs start <= stop and step > 0")
         if log:
             raise SearchSpaceError(f"{key}: a range has a step, which Optuna cannot combine with a log scale")
-        if all(isinstance(v, int) for v in (start, stop, step)):
+        if isinstance(start, int) and isinstance(stop, int) and isinstance(step, int):
             return IntDistribution(start, stop, step=step)
         return FloatDistribution(float(start), float(stop), step=float(step))
     if isinstance(sweep, ChoiceSweep):
         if log:
             raise SearchSpaceError(f"{key}: `log` does not apply to a choice")
         choices = tuple(sweep.list)
-        if not choices or not all(c is None or isinstance(c, bool | int | float | str) for c in choices):
+        valid = tuple(c for c in choices if c is None or isinstance(c, bool | int | float | str))
+        if not choices or len(valid) != len(choices):
             raise SearchSpaceError(
                 f"{key}: choice(...) needs null, booleans, numbers or strings, got {choices}"
             )
-        return CategoricalDistribution(choices)
+        return CategoricalDistribution(valid)
     raise SearchSpaceError(f"{key}: unsupported sweep {override.input_line!r}; use interval, range or choice")

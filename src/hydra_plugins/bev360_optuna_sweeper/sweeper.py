@@ -28,7 +28,7 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from hydra.core.plugins import Plugins
 from hydra.plugins.sweeper import Sweeper
@@ -49,7 +49,7 @@ class OptunaSweeper(Sweeper):
         self,
         study_name: str,
         storage: str | None,
-        direction: str,
+        direction: Literal["maximize", "minimize"],
         n_trials: int,
         sampler: Any,
         pruner: Any,
@@ -172,6 +172,7 @@ class OptunaSweeper(Sweeper):
         else:
             self._run_trials(study, space)
         if not self.worker:
+            assert self.config is not None
             print_study(study, self._storage_url(), str(self.config.get("optimized_metric")))
         done = len(finished_trials(study))
         running = len([t for t in study.get_trials(deepcopy=False) if t.state.name == "RUNNING"])
@@ -274,6 +275,7 @@ class OptunaSweeper(Sweeper):
                     trial.set_user_attr(key, val)
             except ValueError as err:  # the run finished and returned its objective: keep the trial, say why
                 trial.set_user_attr("record_error", str(err)[:2000])
+        assert value is not None  # checked with the error above
         study.tell(trial, float(value))
         return "complete"
 
@@ -312,10 +314,10 @@ class OptunaSweeper(Sweeper):
                 "hydra.sweeper.workers > 1 starts the same command again: run it as `python -m bev360.train ...`"
             )
         module = spec.name.removesuffix(".__main__")
-        task = list(OmegaConf.to_container(self.config.hydra.overrides.task))
+        task = _override_list(self.config.hydra.overrides.task)
         hydra = [
             o
-            for o in OmegaConf.to_container(self.config.hydra.overrides.hydra)
+            for o in _override_list(self.config.hydra.overrides.hydra)
             if not o.startswith(("hydra.sweeper.workers=", "hydra.sweeper.worker="))
         ]
         return [
@@ -354,3 +356,10 @@ def _cuda_device_count() -> int:
     import torch
 
     return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def _override_list(node: Any) -> list[str]:
+    """A ``hydra.overrides.*`` list node as a plain list of override strings."""
+    items = OmegaConf.to_container(node)
+    assert isinstance(items, list)
+    return items

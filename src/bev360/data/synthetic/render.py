@@ -105,6 +105,7 @@ def _hit_part(part: Part, d: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray,
                 tmins.append(lo)
                 near = lo if near is None else np.maximum(near, lo)
                 far = hi if far is None else np.minimum(far, hi)
+        assert near is not None and far is not None
         which = np.nonzero((near <= far) & (near > _EPS) & (near < depth))[0]
         t = near[which]
         axis = np.where(t == tmins[0][which], 0, np.where(t == tmins[1][which], 1, 2))
@@ -155,6 +156,7 @@ def _albedo(part: Part, p: np.ndarray, axis: np.ndarray | None, half: np.ndarray
         m = np.sin(k * p[:, 0] + 1.3) * np.sin(k * p[:, 1] + 0.7) * np.sin(k * p[:, 2] + 2.1)
         return base[None] * (0.85 + 0.3 * m)[:, None]
     # Facade: a grid of dark windows on the walls, a darker flat roof.
+    assert axis is not None and half is not None  # box hits only (a facade is a box)
     z = p[:, 2] + half[2]
     u = np.where(axis == 0, p[:, 1] + half[1], p[:, 0] + half[0])
     window = ((u % 3.5) > 0.9) & ((u % 3.5) < 2.6) & ((z % 3.0) > 0.9) & ((z % 3.0) < 2.3) & (z > 0.8)
@@ -230,6 +232,7 @@ def cast(scene: Scene, bundle: RayBundle) -> Hits:
 
     def draw(parts: Sequence[Part], centre: np.ndarray | None, radius: float, oid: int, idx=None) -> None:
         if idx is None:
+            assert centre is not None  # callers pass either idx or centre
             idx = bundle.select(centre, radius)
         if idx.size == 0:
             return
@@ -371,7 +374,7 @@ def render_frame(
     colour = shade(scene, bundle, hits)
     colour *= scene.exposure * np.asarray(scene.white_balance, np.float32)
     colour *= (1.0 - scene.vignetting * lens_r**2.5)[:, None]
-    img = np.zeros((h * w, 3), dtype=np.float32)
+    img: np.ndarray = np.zeros((h * w, 3), dtype=np.float32)
     img[bundle.order] = colour
     img = img.reshape(h, w, 3)
     if scene.blur_sigma > 0:  # optics are never pixel-sharp; also softens the ray-casting aliasing

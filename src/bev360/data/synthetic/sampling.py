@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TypeVar, overload
 
 import numpy as np
 
@@ -70,14 +71,17 @@ _TROUSERS = ((0.08, 0.10, 0.20), (0.06, 0.06, 0.06), (0.35, 0.35, 0.36), (0.60, 
 _SKIN = ((0.85, 0.67, 0.55), (0.62, 0.45, 0.33), (0.36, 0.24, 0.17))
 
 
+_T = TypeVar("_T")
+
+
 def _jitter(
-    rng: np.random.Generator, colour: Sequence[float], amount: float = 0.05
+    rng: np.random.Generator, colour: Sequence[float] | float, amount: float = 0.05
 ) -> tuple[float, float, float]:
     c = np.clip(np.asarray(colour) * (1.0 + rng.uniform(-amount, amount, 3)), 0.0, 1.0)
     return (float(c[0]), float(c[1]), float(c[2]))
 
 
-def _pick(rng: np.random.Generator, options: Sequence) -> object:
+def _pick(rng: np.random.Generator, options: Sequence[_T]) -> _T:
     return options[int(rng.integers(len(options)))]
 
 
@@ -238,11 +242,21 @@ def _sample_vehicles(rng, roads, placer, ground_z, objects) -> None:
         placed += 1
 
 
+def _triple(values: np.ndarray) -> tuple[float, float, float]:
+    """A length-3 array as a tuple of Python floats (an RGB colour)."""
+    a, b, c = (float(v) for v in values)
+    return (a, b, c)
+
+
 def _car_weights() -> np.ndarray:
     w = np.array([wt for _, wt in _CAR_COLOURS])
     return w / w.sum()
 
 
+@overload
+def _r(a: float, b: float, /) -> tuple[float, float]: ...
+@overload
+def _r(a: float, b: float, c: float, /) -> tuple[float, float, float]: ...
 def _r(*values: float) -> tuple[float, ...]:
     # Label files carry millimetre precision; the renderer uses the same rounded numbers.
     return tuple(round(float(v), 3) for v in values)
@@ -386,8 +400,8 @@ def sample_scene(rng: np.random.Generator) -> Scene:
         ambient=float(ambient),
         diffuse=float(diffuse),
         light_colour=light,
-        sky_zenith=tuple(float(v) for v in np.clip(zenith * bright, 0, 1)),
-        sky_horizon=tuple(float(v) for v in np.clip(horizon * bright, 0, 1)),
+        sky_zenith=_triple(np.clip(zenith * bright, 0, 1)),
+        sky_horizon=_triple(np.clip(horizon * bright, 0, 1)),
         asphalt=_jitter(rng, (0.30, 0.30, 0.32), 0.12),
         verge=_jitter(rng, _pick(rng, ((0.22, 0.38, 0.13), (0.30, 0.40, 0.16), (0.40, 0.38, 0.30))), 0.08),
         pavement_colour=_jitter(rng, (0.56, 0.54, 0.51), 0.08),

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
-from bev360.models.heads import SparseHeads
+from bev360.models.heads import SparseHeads, _SparseHead
 from bev360.models.sparse import (
     CONV_MODES,
     DENSE_THRESHOLD,
@@ -76,6 +76,8 @@ def fourier_frequencies(num_freqs: int) -> list[float]:
 class FourierEmbedding(nn.Module):
     """γ(p) = [cos 2πb_k p, sin 2πb_k p] per coordinate → MLP 6F → 256 → 256 → out (GELU), added per 3D point."""
 
+    freq_table: Tensor
+
     def __init__(self, out_channels: int = 128, num_freqs: int = 8, hidden_channels: int = 256) -> None:
         super().__init__()
         if num_freqs < 1:
@@ -106,7 +108,9 @@ class FourierEmbedding(nn.Module):
 
     def forward(self, coords: Tensor) -> Tensor:
         """(..., 3) coordinates → (..., out_channels)."""
-        w = self.mlp[0].weight
+        first = self.mlp[0]
+        assert isinstance(first, nn.Linear)
+        w = first.weight
         return self.mlp(self.encode(coords).to(w.dtype))
 
 
@@ -219,6 +223,9 @@ class CoarseFineSampler(nn.Module):
             dense sampler's parameter of the same name sets the same width there.
         conv_mode, dense_threshold: how the finest U-Net levels and the heads compute ("auto", "gather", "dense").
     """
+
+    lattice_uv: Tensor
+    embed_coords: Tensor
 
     def __init__(
         self,
@@ -467,8 +474,9 @@ class CoarseFineSampler(nn.Module):
         # tests/models/samplers/test_coarse_fine.py checks the two agree.
         out = {}
         for name, head in self.heads.heads.items():
-            h = submanifold_conv2d(y, head.conv.weight, None, mode="gather")
-            h = F.relu(F.layer_norm(h.features, (h.channels,), eps=head.eps))
+            assert isinstance(head, _SparseHead)
+            hidden = submanifold_conv2d(y, head.conv.weight, None, mode="gather")
+            h = F.relu(F.layer_norm(hidden.features, (hidden.channels,), eps=head.eps))
             h = F.linear(h, head.proj.weight.flatten(1), head.proj.bias)
             if name == "center":
                 h = torch.sigmoid(h)  # densified afterwards, so unsampled cells stay 0 as in SparseHeads

@@ -86,6 +86,8 @@ class DenseSampler(nn.Module):
         head_channels: hidden width of each head; None → ``bev_channels`` (the reference: 128).
     """
 
+    sampling_grid: Tensor
+
     def __init__(
         self,
         in_channels: int,
