@@ -143,34 +143,30 @@ def check_each_trial_ran_once(study, n_trials):
     return {t.user_attrs["worker"] for t in complete}
 
 
-@pytest.mark.slow
-def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
-    storage = f"journal:{tmp_path}/study.journal"
+def run_two_workers(tmp_path, storage, n_trials, sleep_s=2):
+    """A study of ``n_trials`` stand-in trials (``sleep_s`` each) run by 2 worker processes on ``storage``."""
     proc = run_study(
         tmp_path,
-        "hydra.sweeper.n_trials=4",
+        f"hydra.sweeper.n_trials={n_trials}",
         "hydra.sweeper.workers=2",
         *NO_PRUNING,
         storage=storage,
-        env={"FAKE_TRAIN_SLEEP": "2"},
+        env={"FAKE_TRAIN_SLEEP": str(sleep_s)},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    check_each_trial_ran_once(load(tmp_path, storage=storage), 4)
+    return check_each_trial_ran_once(load(tmp_path, storage=storage), n_trials)
+
+
+@pytest.mark.slow
+def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
+    run_two_workers(tmp_path, f"journal:{tmp_path}/study.journal", 4)
     assert all((tmp_path / "logs" / "optuna" / "s" / f"worker_{i}.log").is_file() for i in range(2))
 
 
 @pytest.mark.slow
 def test_two_workers_on_postgresql_run_every_trial_exactly_once(tmp_path, postgres_url):
-    proc = run_study(
-        tmp_path,
-        "hydra.sweeper.n_trials=6",
-        "hydra.sweeper.workers=2",
-        *NO_PRUNING,
-        storage=postgres_url,
-        env={"FAKE_TRAIN_SLEEP": "2"},
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    workers = check_each_trial_ran_once(load(tmp_path, storage=postgres_url), 6)
+    # trials long enough that a worker which starts a few seconds late still gets some
+    workers = run_two_workers(tmp_path, postgres_url, 6, sleep_s=5)
     assert len(workers) == 2, f"both workers should have run trials, got {workers}"
 
 
