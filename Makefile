@@ -10,6 +10,8 @@ DATA_DIR ?= data/synthetic
 FRAMES ?= 480
 SEED ?= 0
 PYTEST_ARGS ?=
+# test processes (pytest-xdist; one file stays on one process, so module and session fixtures are shared within it)
+PYTEST_WORKERS ?= 2
 # Sweeps (see README "Sweeps and dashboards"). `make sweep`: the quickstart at 192 × 384, 3 epochs, no test;
 # conf/hparams_search/gamma_optuna.yaml enqueues γ = 0, 5, 2, 1 first (raise SWEEP_TRIALS to let TPE go on from there).
 SAMPLER ?= dense
@@ -37,7 +39,18 @@ $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 
+# The CUDA build of torch alone is ~5.5 GB in .venv; pip's cache would hold a second copy of every wheel, so it is
+# off (PIP_NO_CACHE_DIR). Too little free space for a first install stops here with the figure, not halfway through.
+NEED_FREE_GB ?= 8
+export PIP_NO_CACHE_DIR := 1
+
 $(STAMP): pyproject.toml | $(VENV)/bin/python
+	@free=$$(df -Pk $(VENV) | awk 'NR==2 {print int($$4 / 1048576)}'); \
+	if [ "$$free" -lt $(NEED_FREE_GB) ] && ! $(PY) -c "import torch" 2>/dev/null; then \
+	  echo "error: $$free GB free on the disk of $(VENV); installing torch and the other dependencies needs about" \
+	       "$(NEED_FREE_GB) GB. Free some space (e.g. rm -rf ~/.cache/pip) or set NEED_FREE_GB=0 to try anyway." >&2; \
+	  exit 1; \
+	fi
 	$(PIP) install -q $(TORCH_PIN) || $(PIP) install -q "torch<2.15" "torchvision<0.30"
 	$(PIP) install -q -e ".[dev]" --config-settings editable_mode=compat
 	@touch $(STAMP)
@@ -59,7 +72,7 @@ test-deps:
 	fi
 
 test: install test-deps
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 data: install
 	$(PY) -m bev360.data synth --out $(DATA_DIR) --frames $(FRAMES) --seed $(SEED) --if-missing
@@ -81,7 +94,7 @@ report: install
 	$(PY) -m bev360.report $(RUNS) --out reports/index.html
 
 dashboard: install
-	$(VENV)/bin/optuna-dashboard $(patsubst journal:%,%,$(STORAGE))
+	$(PY) -m bev360.study.dashboard --storage '$(STORAGE)'
 
 lint: install
 	$(VENV)/bin/ruff check src tests

@@ -13,6 +13,9 @@ bench:
   # null: cuda when available, else cpu
   device: null
   precisions: [fp32, bf16]
+  # torch: the precisions above on `device`; onnxruntime: an fp32 ONNX export of the deployed network, timed in
+  # onnxruntime on the CPU (CPUExecutionProvider), inference only
+  runtimes: [torch, onnxruntime]
   repeats: 5
   warmup: 1
   # [H, W] of the timed input, each divisible by 16; null: data.image_size, else the camera's

@@ -13,7 +13,14 @@ import pytest
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
-from helpers.config import TINY_FRAMES, TINY_IMAGE, TRAINED_RUN_OVERRIDES, compose_config
+from helpers.ci import missing_program
+from helpers.config import (
+    CONFIDENT_RUN_OVERRIDES,
+    TINY_FRAMES,
+    TINY_IMAGE,
+    TRAINED_RUN_OVERRIDES,
+    compose_config,
+)
 from helpers.postgres import DEFAULT_PG_BIN, pg_bin_dir, postgres_server
 
 
@@ -54,14 +61,36 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_dataset: Path) ->
     return {"metrics": metrics, "summary": objects["summary"], "output_dir": tmp / "run", "tmp": tmp}
 
 
+@pytest.fixture(scope="session")
+def confident_run(tmp_path_factory: pytest.TempPathFactory, tiny_dataset: Path) -> dict[str, Any]:
+    """Train once on the tiny data until the model is confident (``CONFIDENT_RUN_OVERRIDES``); returns the
+    metrics, the run dir and its ``last.ckpt``. For tests that compare thresholded maps; ``trained_run``'s
+    3-step model gives probabilities of about 0.3 to 0.7 everywhere."""
+    from bev360.train import train
+
+    tmp = tmp_path_factory.mktemp("confident")
+    cfg = compose_config("train", CONFIDENT_RUN_OVERRIDES, tiny_dataset, tmp / "run", tmp / "logs")
+    try:
+        metrics, objects = train(cfg)
+    finally:
+        GlobalHydra.instance().clear()
+    ckpt = tmp / "run" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file(), f"the confident run wrote no {ckpt}"
+    return {"metrics": metrics, "summary": objects["summary"], "output_dir": tmp / "run", "ckpt": ckpt}
+
+
 @pytest.fixture
 def postgres_url() -> Iterator[str]:
-    """SQLAlchemy URL of a throw-away PostgreSQL database (skips when the server binaries are absent)."""
+    """SQLAlchemy URL (with its password) of a throw-away PostgreSQL database; skips when the server binaries or
+    psycopg2 are absent, and fails instead under ``CI=true``."""
     if pg_bin_dir() is None:
-        pytest.skip(
-            f"PostgreSQL server binaries not found (looked in $PG_BIN, {DEFAULT_PG_BIN}, PATH); "
+        missing_program(
+            f"PostgreSQL server binaries not found (looked in $PG_BIN, or {DEFAULT_PG_BIN} and PATH); "
             "install them with `apt-get install postgresql` to run this test"
         )
-    pytest.importorskip("psycopg2", reason="psycopg2 is needed for postgresql+psycopg2:// URLs")
+    try:
+        import psycopg2  # noqa: F401  (only whether it imports)
+    except ImportError:
+        missing_program("psycopg2 is needed for postgresql+psycopg2:// URLs: pip install psycopg2-binary")
     with postgres_server() as url:
         yield url

@@ -61,9 +61,33 @@ def test_training_step_is_timed_on_the_output_grid_of_a_coarser_lattice() -> Non
     assert res["timing"]["bf16"]["train_step_s_median"] > 0
 
 
+def test_onnxruntime_row_beside_torch() -> None:
+    """The onnxruntime runtime exports the deployed net and times it on the CPU; the table shows its row."""
+    net = _net()
+    res = run_bench(
+        net, image_size=(32, 64), batch=2, device="cpu", repeats=1, warmup=0, runtimes=["onnxruntime"]
+    )
+    assert set(res["timing"]) == {"onnxruntime"} and res["runtimes"] == ["onnxruntime"]
+    ort = res["timing"]["onnxruntime"]
+    assert ort["latency_ms_median"] > 0 and ort["throughput_img_s"] > 0 and ort["peak_mem_infer_mb"] >= 0
+    assert ort["train_step_s_median"] is None and ort["peak_mem_train_mb"] is None
+    assert ort["threads"] == torch.get_num_threads() and ort["onnx_mb"] > 0
+    assert 0 <= ort["seg_max_abs_diff_vs_torch_fp32"] <= 1e-3
+    table = format_table(res)
+    row = next(line for line in table.splitlines() if line.startswith("ort fp32 "))
+    assert row.split()[-1] == "–" and "onnxruntime CPUExecutionProvider" in table
+    json.dumps(res)  # serialisable
+    assert net.training is False  # the bench's own net is left as it was (eval), the export used a copy
+
+
 def test_bench_options_are_validated() -> None:
     cfg = compose_config("bench", ["experiment=quickstart", "bench.timing=false", "bench.precisions=[bf16]"])
     assert cfg.bench.timing is False and list(cfg.bench.precisions) == ["bf16"] and cfg.bench.repeats == 5
+    assert list(cfg.bench.runtimes) == ["torch", "onnxruntime"]
+    with pytest.raises(ValueError, match=r"bench.runtimes \['tensorrt'\]: use a non-empty subset"):
+        run_bench(_net(), image_size=(32, 64), runtimes=["tensorrt"], timing=False)
+    with pytest.raises(ValueError, match=r"bench.runtimes \[\]"):
+        run_bench(_net(), image_size=(32, 64), runtimes=[], timing=False)
     # a misspelt option is refused at composition, naming the key
     with pytest.raises(ConfigCompositionException, match=r"bench\.repeat"):
         compose_config("bench", ["bench.repeat=3"])

@@ -9,24 +9,29 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
+from unittest.mock import MagicMock
 
+import cv2
 import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from hydra.utils import instantiate
+from lightning.pytorch.loggers import WandbLogger
 
 from bev360.callbacks import (
+    BEVPictureLogger,
     RNGStateCheckpoint,
     apply_float32_matmul_precision,
-    bev_picture,
     offset_rng_by_rank,
     rank_seed,
     relax_determinism,
 )
+from bev360.geometry.grid import BEVGrid
 from bev360.runs import seed_run
-from bev360.viz import BEV_BACKGROUND, FN_COLOUR, FP_COLOUR, TP_COLOUR
+from bev360.viz import TP_COLOUR, render_validation
 
 
 def _draws() -> tuple[float, float, list[float]]:
@@ -179,25 +184,89 @@ def test_module_setup_applies_the_run_settings(compose_fast, torch_flags: None) 
 
 
 # ---------------------------------------------------------------------------------------- BEV picture
-def test_bev_picture_colours_tp_fp_fn() -> None:
-    target = torch.zeros(8, 8)
-    logits = torch.full((8, 8), -5.0)
-    target[0, 0] = 1
-    logits[0, 0] = 5  # TP
-    logits[1, 1] = 5  # FP
-    target[7, 7] = 1  # FN
-    image = torch.rand(3, 16, 32)
-    pic = bev_picture(image, target, logits)
-    assert pic.dtype == np.uint8 and pic.shape == (8, 16 + 2 + 8 + 2 + 8 + 2 + 8, 3)
-    overlay = pic[:, -8:]
-    assert tuple(overlay[0, 0]) == TP_COLOUR and tuple(overlay[1, 1]) == FP_COLOUR
-    assert tuple(overlay[7, 7]) == FN_COLOUR and tuple(overlay[0, 7]) == BEV_BACKGROUND
-    gt_panel = pic[:, 18:26]
-    assert gt_panel[0, 0].tolist() == [255] * 3 and gt_panel[1, 1].tolist() == [0] * 3
-    prob_panel = pic[:, 28:36]
-    assert prob_panel[0, 0, 0] > 250 and prob_panel[7, 7, 0] < 5  # sigmoid(±5)
-    with pytest.raises(ValueError, match="equal"):
-        bev_picture(image, target, logits[:4])
+#: The tiny grid: 40 × 40 cells of 2.5 m (the reference 100 m square).
+GRID = BEVGrid(rows=40, cols=40, resolution=2.5)
+
+
+def _viz(stem: str = "0000000005") -> dict[str, Any]:
+    """What BEVLitModule.validation_step returns under "viz": a TP block, an FP block, an FN block."""
+    target = torch.zeros(GRID.shape)
+    logits = torch.full(GRID.shape, -5.0)
+    target[4:8, 26:30] = 1
+    logits[4:8, 26:30] = 5.0  # TP: 35 m ahead, 20 m right
+    logits[30:34, 4:8] = 5.0  # FP
+    target[4:8, 4:8] = 1  # FN
+    image = torch.linspace(0, 1, 3 * 64 * 128).reshape(3, 64, 128)  # the same frame every call
+    return {"image": image, "target": target, "logits": logits, "stem": stem}
+
+
+def _trainer(root: Path, loggers: list[Any], rank_zero: bool = True) -> Any:
+    return SimpleNamespace(
+        is_global_zero=rank_zero, default_root_dir=str(root), global_step=7, loggers=loggers
+    )
+
+
+def test_bev_picture_logger_writes_the_validation_picture_and_logs_it_to_wandb(tmp_path: Path) -> None:
+    wandb = MagicMock(spec=WandbLogger)
+    csv = MagicMock()  # any other logger gets nothing
+    callback = BEVPictureLogger()
+    module = SimpleNamespace(grid=GRID)
+    callback.on_validation_batch_end(_trainer(tmp_path, [csv, wandb]), module, {"viz": _viz()}, None, 3)
+    path = tmp_path / "bev" / "val_step000007_batch0003.png"
+    assert callback.last_path == path and callback.paths == [path]
+    written = cv2.imread(str(path))[..., ::-1]
+    assert written.shape == (416, 1638, 3)  # validation_picture's size, whatever the frame and grid
+    expected = render_validation(_viz()["image"], _viz()["target"], _viz()["logits"], GRID)
+    assert _near_colour(written, expected.pixel_of("overlay", 35.0, -20.0), TP_COLOUR)
+    wandb.log_image.assert_called_once()
+    kwargs = wandb.log_image.call_args.kwargs
+    assert kwargs["key"] == "val/bev" and kwargs["step"] == 7
+    np.testing.assert_array_equal(kwargs["images"][0], written)
+    assert kwargs["caption"][0].startswith("0000000005 (step 7): input | ground truth | P(vehicle)")
+    assert not csv.method_calls
+    # Not rank zero, or no picture in the outputs: nothing is written.
+    callback.on_validation_batch_end(
+        _trainer(tmp_path, [wandb], rank_zero=False), module, {"viz": _viz()}, None, 4
+    )
+    callback.on_validation_batch_end(_trainer(tmp_path, [wandb]), module, {"loss": 0.0}, None, 5)
+    assert callback.paths == [path] and wandb.log_image.call_count == 1
+
+
+def _near_colour(image: np.ndarray, pixel: tuple[Any, Any], colour: tuple[int, int, int]) -> bool:
+    row, col = (int(v) for v in pixel)
+    return bool(np.abs(image[row, col].astype(int) - np.array(colour)).max() <= 3)
+
+
+def test_bev_picture_logger_uses_the_module_grid_and_says_when_it_has_none(tmp_path: Path) -> None:
+    callback = BEVPictureLogger(dirpath=tmp_path / "pics")
+    with pytest.warns(
+        UserWarning, match=r"has no grid attribute; .* 40×40 grid at 2.5 m over the reference 100 m"
+    ):
+        callback.on_validation_batch_end(_trainer(tmp_path, []), SimpleNamespace(), {"viz": _viz()}, None, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per callback
+        callback.on_validation_batch_end(_trainer(tmp_path, []), SimpleNamespace(), {"viz": _viz()}, None, 1)
+    # The fallback grid is the tiny grid itself: the same picture as with the module's grid.
+    with_grid = BEVPictureLogger(dirpath=tmp_path / "grid")
+    with_grid.on_validation_batch_end(
+        _trainer(tmp_path, []), SimpleNamespace(grid=GRID), {"viz": _viz()}, None, 0
+    )
+    assert callback.paths[0].parent == tmp_path / "pics"
+    np.testing.assert_array_equal(cv2.imread(str(callback.paths[0])), cv2.imread(str(with_grid.paths[0])))
+    # A module grid that is not a BEVGrid, or one the maps do not lie on, is an error, not a guess.
+    with pytest.raises(
+        TypeError, match=r"SimpleNamespace.grid is a tuple, expected a bev360.geometry.grid.BEVGrid"
+    ):
+        callback.on_validation_batch_end(
+            _trainer(tmp_path, []), SimpleNamespace(grid=(40, 40)), {"viz": _viz()}, None, 2
+        )
+    with pytest.raises(
+        ValueError, match=r"validation_picture: target has shape \(40, 40\) but the grid is 200×200"
+    ):
+        callback.on_validation_batch_end(
+            _trainer(tmp_path, []), SimpleNamespace(grid=BEVGrid()), {"viz": _viz()}, None, 3
+        )
+    assert len(callback.paths) == 2
 
 
 def test_rng_state_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -> None:

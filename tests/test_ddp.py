@@ -15,6 +15,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from torch.utils.data import DistributedSampler, SequentialSampler
 
+from bev360 import registry
 from bev360.data import Dur360BEVDataModule
 from bev360.data.dataset import collate_bev
 from bev360.eval import evaluate
@@ -89,27 +90,22 @@ def _rates(logits: torch.Tensor, target: torch.Tensor, grid: Any) -> dict[str, f
 
 @pytest.mark.slow
 def test_two_process_metrics_equal_single_process(trained_run, tmp_path: Path) -> None:
-    checkpoint = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
-    # A model trained 3 steps may predict no cell, and 0 == 0 proves nothing: move the seg bias so that the
-    # held-out frames get as many predicted cells as labelled ones.
-    model, frames = _model_and_frames(checkpoint)
+    ckpt = trained_run["summary"]["checkpoint"]
+    model, frames = _model_and_frames(torch.load(ckpt, map_location="cpu", weights_only=True))
     with torch.no_grad():
         logits = model(frames["image"])["seg"]
+    # not 0 == 0: the trained model predicts vehicle cells on the held-out frames, a part of the grid (at the
+    # metric's own threshold, logit > 0)
     labelled = float((frames["bev_seg"] > 0.5).float().mean())
     assert 0 < labelled < 0.5
-    checkpoint["state_dict"]["net.sampler.heads.heads.seg.3.bias"] -= torch.quantile(logits, 1 - labelled)
-    shifted = tmp_path / "shifted.ckpt"
-    torch.save(checkpoint, shifted)
-    model, frames = _model_and_frames(checkpoint)
-    with torch.no_grad():
-        logits = model(frames["image"])["seg"]
+    assert 0.01 < float((logits > 0).float().mean()) < 0.9
     both = _rates(logits, frames["bev_seg"], model.grid)
     first = _rates(logits[:1], frames["bev_seg"][:1], model.grid)
     # each rank sees one of the two frames: a rank-local precision or recall would differ from the total
     assert any(abs(first[k] - both[k]) > 1e-3 for k in RATES)
 
     try:
-        common = [f"ckpt_path={shifted}", "data.batch_size=1", "trainer.enable_progress_bar=false"]
+        common = [f"ckpt_path={ckpt}", "data.batch_size=1", "trainer.enable_progress_bar=false"]
         single, _ = evaluate(compose_config("eval", [*common, f"paths.output_dir={tmp_path / 'one'}"]))
         double, objects = evaluate(
             compose_config("eval", [*common, f"paths.output_dir={tmp_path / 'two'}", *DDP_CPU])
@@ -179,7 +175,7 @@ def test_two_process_fit_and_post_fit_test(uneven_dataset: Path, tmp_path: Path)
         "trainer.num_sanity_val_steps=0",
         "model.viz_every_n_val_steps=0",
         "test=true",
-        "+callbacks.probe._target_=test_ddp.FrameProbe",
+        f"+callbacks.probe._target_={registry.register(FrameProbe)}",  # a config names only registered classes
         f"+callbacks.probe.out_dir={probe}",
     ]
     try:
@@ -223,8 +219,12 @@ def test_two_process_fit_and_post_fit_test(uneven_dataset: Path, tmp_path: Path)
         )
     finally:
         GlobalHydra.instance().clear()
+        registry.unregister(FrameProbe)  # the checkpoint's stored config names it too
     # the mean loss over 3 frames: with a frame repeated (4 of 3) it would differ
     assert metrics["test/loss"] == pytest.approx(single["test/loss"], rel=1e-5)
+    # not 0 == 0: the model trained over 2 processes predicts vehicle cells, some of them right
+    for name in ("iou_100", "precision_100", "recall_100"):
+        assert 0 < single[f"test/{name}"] < 1, name
     for name in METRICS:
         assert metrics[f"test/{name}"] == pytest.approx(single[f"test/{name}"], abs=1e-6), name
 

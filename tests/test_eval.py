@@ -3,15 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 from hydra.core.global_hydra import GlobalHydra
 
+from bev360.data.dataset import collate_bev
 from bev360.eval import evaluate, load_checkpoint
 from bev360.lit_module import CONFIG_KEY
 from bev360.record import read_record
+from helpers.ci import marker_node
 from helpers.config import compose_config
+
+
+def predicted_cells(model: torch.nn.Module, datamodule: Any) -> tuple[int, int]:
+    """(cells predicted as vehicle, all cells) of the model over the held-out frames, at the metric's logit > 0."""
+    frames = collate_bev([datamodule.val_set[i] for i in range(len(datamodule.val_set))])
+    with torch.no_grad():
+        seg = model.eval()(frames["image"])["seg"]
+    return int((seg > 0).sum()), seg.numel()
 
 
 @pytest.fixture
@@ -41,6 +52,10 @@ def test_eval_reproduces_the_final_validation(trained_run, compose_eval, tmp_pat
     val = trained_run["summary"]["val"]
     for r in (100, 50, 20):
         assert metrics[f"test/iou_{r}"] == pytest.approx(val[f"iou_{r}"], abs=1e-7)
+    # not 0 == 0: the trained model predicts vehicle cells, a part of the grid, some of them right
+    assert val["iou_100"] > 0.01 and metrics["test/recall_100"] > 0.1
+    predicted, cells = predicted_cells(objects["model"], objects["datamodule"])
+    assert 0.01 * cells < predicted < 0.9 * cells
     record = read_record(tmp_path / "eval" / "metrics.json", legacy=False)
     assert record == objects["record"] and record.stage == "test" and record.val == {}
     assert record.train_seed == 0 and record.data_root and record.image_size == [64, 128]
@@ -100,3 +115,64 @@ def test_eval_rebuilds_the_stored_switches_and_keeps_the_compat_label(
     model = objects["model"]
     assert model.test_iou.double_count_last and not model.loss.mask_loss_to_sampled_cells
     assert objects["record"].compat == "paper"
+
+
+@pytest.mark.parametrize(
+    ("target", "key"),
+    [("builtins.open", "model.loss"), ("os.system", "grid"), ("subprocess.run", "model.ranges_m[1]")],
+)
+def test_eval_refuses_a_checkpoint_that_names_an_unregistered_target(
+    trained_run, compose_eval, tmp_path: Path, target: str, key: str
+) -> None:
+    """A crafted checkpoint (nested, top-level and in-list `_target_`) is refused and its target never called."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from bev360.registry import UnregisteredTargetError
+
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    stored = ckpt[CONFIG_KEY]
+    marker = tmp_path / "called"
+    node = marker_node(target, marker)
+    if key == "model.loss":
+        stored["model"]["loss"] = node
+    elif key == "grid":
+        stored["grid"] = node
+    else:
+        stored["model"]["ranges_m"] = [100, node, 20]
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(ckpt, crafted)
+    # such a node is live: built, it creates its marker (Hydra's own blocklist stops only some, e.g. os.system)
+    instantiate(OmegaConf.create(marker_node("builtins.open", tmp_path / "control")))
+    assert (tmp_path / "control").exists()
+
+    with pytest.raises(UnregisteredTargetError) as err:
+        evaluate(compose_eval(f"ckpt_path={crafted}"))
+    assert str(err.value).startswith(f"checkpoint {crafted} (stored config `{CONFIG_KEY}`): 1 `_target_`")
+    assert f"{key}._target_ = {target!r}" in str(err.value)
+    assert not marker.exists()
+    assert not (tmp_path / "eval" / "metrics.json").exists()
+
+
+def test_eval_refuses_a_checkpoint_value_of_the_wrong_type(trained_run, compose_eval, tmp_path: Path) -> None:
+    from bev360.config import ConfigTypeError
+
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    ckpt[CONFIG_KEY]["model"]["loss"]["gamma"] = "two"
+    crafted = tmp_path / "typed.ckpt"
+    torch.save(ckpt, crafted)
+    with pytest.raises(ConfigTypeError, match=r"model\.loss\.gamma: expected float, got str 'two'") as err:
+        evaluate(compose_eval(f"ckpt_path={crafted}"))
+    assert str(crafted) in str(err.value)
+
+
+def test_eval_refuses_a_checkpoint_whose_config_is_not_a_mapping(
+    trained_run, compose_eval, tmp_path: Path
+) -> None:
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    ckpt[CONFIG_KEY] = [{"_target_": "builtins.open", "_args_": [str(tmp_path / "called"), "w"]}]
+    crafted = tmp_path / "listed.ckpt"
+    torch.save(ckpt, crafted)
+    with pytest.raises(TypeError, match=rf"checkpoint {crafted}: `{CONFIG_KEY}` is a list"):
+        evaluate(compose_eval(f"ckpt_path={crafted}"))
+    assert not (tmp_path / "called").exists()

@@ -11,6 +11,8 @@ import pytest
 COMMANDS = {
     "train": "experiment:",
     "eval": "ckpt_path",
+    "predict": "ckpt_path",
+    "export": "format",
     "bench": "bench:",
     "data": "synth",
     "report": "--out",

@@ -1,4 +1,5 @@
-"""Visualisation: boxes land where the camera projects them, BEV overlays use the documented colours."""
+"""Visualisation: boxes land where the camera projects them, BEV overlays use the documented colours, and the
+renderer's pictures have a fixed size and put each BEV cell where their metre axes say."""
 
 from __future__ import annotations
 
@@ -8,9 +9,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from matplotlib import colormaps
 
 from bev360 import viz
 from bev360.geometry.camera import DualFisheyeCamera
+from bev360.geometry.grid import BEVGrid
 
 
 def test_box_corners_axis_aligned_and_rotated():
@@ -70,35 +73,218 @@ def test_bev_overlay_colours():
         viz.bev_overlay(pred, gt[:100])
 
 
-def test_bev_panel_layout_and_content():
-    seg = np.zeros((1, 200, 200), np.float32)
-    seg[0, 40:50, 60:64] = 1
-    center = np.zeros((1, 200, 200), np.float32)
-    center[0, 45, 62] = 1.0
-    offset = np.zeros((2, 200, 200), np.float32)
-    panel = viz.bev_panel(seg, center, offset, scale=2)
-    assert panel.shape == (26 + 400, 3 * 400 + 2 * 8, 3)
-    tile = panel[26:, :400]
-    assert (tile[2 * 40 : 2 * 50, 2 * 60 : 2 * 64] == 235).all()  # the footprint, enlarged 2×
-    assert (tile[2 * 10 : 2 * 20, 2 * 10 : 2 * 20] == viz.BEV_BACKGROUND).all()
-    heat = panel[26:, 408:808]
-    assert heat[2 * 45, 2 * 62].sum() > heat[0, 0].sum()
-    with pytest.raises(ValueError, match="shapes disagree"):
-        viz.bev_panel(seg, center[:, :100], offset)
+def test_bev_overlay_ego_mark_can_be_left_out():
+    empty = np.zeros((40, 40), bool)
+    assert tuple(viz.bev_overlay(empty, empty)[20, 20]) == (255, 255, 255)
+    assert tuple(viz.bev_overlay(empty, empty, mark_ego=False)[20, 20]) == viz.BEV_BACKGROUND
 
 
-def test_show_sample_and_save_png(tmp_path: Path):
-    item = {
-        "image": torch.rand(3, 640, 1280),
-        "bev_seg": torch.zeros(1, 200, 200),
-        "center": torch.zeros(1, 200, 200),
-        "offset": torch.zeros(2, 200, 200),
-        "boxes": torch.tensor([[8.0, -3.0, -1.3, 4.5, 1.8, 1.5, 0.0]]),
+# ---------------------------------------------------------------------------------------------- the renderer
+#: The tiny grid of the tests: 40 × 40 cells of 2.5 m, the same 100 m square as the reference grid.
+GRID = BEVGrid(rows=40, cols=40, resolution=2.5)
+#: A 4 × 4-cell block centred 35 m ahead and 20 m to the right (continuous cell (6, 28)), clear of every
+#: range square (sides at ±10, ±25, ±50 m), the ego marker and the scale bar.
+BLOCK = (slice(4, 8), slice(26, 30))
+BLOCK_X, BLOCK_Y = 35.0, -20.0
+
+
+def _viridis(value: float) -> np.ndarray:
+    return np.array(colormaps[viz.PROB_CMAP](value)[:3]) * 255
+
+
+def _at(pic: viz.Picture, panel: str, x_m: float, y_m: float) -> np.ndarray:
+    """The output pixel under the LiDAR point (x_m forward, y_m left) of a BEV panel."""
+    row, col = pic.pixel_of(panel, x_m, y_m)
+    return pic.image[int(row), int(col)].astype(float)
+
+
+def _close(rgb: np.ndarray, colour: np.ndarray | tuple[int, int, int], tol: float = 3.0) -> bool:
+    return bool(np.abs(rgb - np.asarray(colour, dtype=float)).max() <= tol)
+
+
+def _block_prob(value: float = 1.0) -> np.ndarray:
+    prob = np.zeros(GRID.shape, np.float32)
+    prob[BLOCK] = value
+    return prob
+
+
+def test_block_centre_is_where_the_grid_says():
+    # The test's own premise, from BEVGrid: rows 4–8 and columns 26–30 centre on 35 m ahead, 20 m right.
+    assert GRID.pixel_to_metric(6.0, 28.0) == (BLOCK_X, BLOCK_Y)
+
+
+@pytest.mark.parametrize(
+    "image",
+    [np.zeros((64, 128, 3), np.uint8), torch.rand(3, 640, 1280), np.full((300, 500, 3), 0.5, np.float32)],
+    ids=["hwc-uint8-64x128", "chw-tensor-640x1280", "hwc-float-300x500"],
+)
+@pytest.mark.parametrize("grid", [GRID, BEVGrid()], ids=["40x40", "200x200"])
+def test_prediction_picture_size_is_fixed(image, grid: BEVGrid):
+    pic = viz.prediction_picture(image, np.zeros(grid.shape, np.float32), grid)
+    assert pic.dtype == np.uint8 and pic.shape == (416, 1318, 3)  # the size its docstring states
+    assert pic.shape[0] % 2 == 0 and pic.shape[1] % 2 == 0  # what an H.264 encoder takes
+
+
+def test_probability_block_lands_where_the_axes_say():
+    pic = viz.render_prediction(np.zeros((64, 128, 3), np.uint8), _block_prob(), GRID, threshold=0.5)
+    for dx, dy in [(0, 0), (4, 4), (-4, -4), (4, -4), (-4, 4)]:  # the block's centre and four inner points
+        assert _close(_at(pic, "prob", BLOCK_X + dx, BLOCK_Y + dy), _viridis(1.0))
+        assert _close(_at(pic, "mask", BLOCK_X + dx, BLOCK_Y + dy), viz.MASK_COLOUR)
+    # Elsewhere the map is 0: the colour map's bottom, and the background on the thresholded panel.
+    assert _close(_at(pic, "prob", -35.0, 35.0), _viridis(0.0))
+    assert _close(_at(pic, "mask", -35.0, 35.0), viz.BEV_BACKGROUND)
+    assert _close(_at(pic, "prob", BLOCK_X, -BLOCK_Y), _viridis(0.0))  # its mirror image is empty
+    # Forward is up and left is to the left: the block (ahead, right) is above and right of the ego.
+    row, col = pic.pixel_of("prob", BLOCK_X, BLOCK_Y)
+    row0, col0 = pic.pixel_of("prob", 0.0, 0.0)
+    assert row < row0 and col > col0
+    assert _close(_at(pic, "prob", 0.0, 0.0), (255, 255, 255))  # the ego marker
+    assert pic.titles["prob"] == "P(vehicle)" and pic.titles["input"] == "input (128×64 px)"
+    assert pic.titles["mask"] == "vehicle: P > 0.5 (16 cells)"
+    assert pic.legend == ("vehicle (P > 0.5)", "ego vehicle (forward up)", "range squares 100/50/20 m")
+
+
+def _near(pic: viz.Picture, panel: str, x_m: float, y_m: float, colour: tuple[int, int, int]) -> bool:
+    """Whether a pixel within 1 px of the point is ``colour`` (a line of < 1 px snaps to one pixel row)."""
+    row, col = (int(v) for v in pic.pixel_of(panel, x_m, y_m))
+    window = pic.image[row - 1 : row + 2, col - 1 : col + 2].reshape(-1, 3).astype(float)
+    return bool((np.abs(window - colour).max(axis=1) <= 10).any())
+
+
+def test_range_squares_follow_the_crops():
+    pic = viz.render_prediction(np.zeros((64, 128, 3), np.uint8), np.zeros(GRID.shape), GRID)
+    grey = (201, 201, 201)  # the squares' colour, #c9c9c9
+    for side in (50.0, 20.0):
+        rows, cols = GRID.crop(side)
+        top, left = GRID.pixel_to_metric(rows.start, cols.start)  # the square's forward and left edges
+        assert top == left == side / 2
+        # Along the forward edge (dashed) many pixels are the square's grey; 2 m inside it none are (on
+        # the right half: the square's label sits in its top-left corner).
+        ys = np.linspace(-0.8 * top, 0.8 * top, 41)
+        assert sum(_near(pic, "prob", top, y, grey) for y in ys) >= 15
+        assert not any(_near(pic, "prob", top - 2.0, y, grey) for y in ys[ys < 0])
+        assert sum(_near(pic, "mask", x, left, grey) for x in ys) >= 15  # the left edge, on the other panel
+
+
+def test_thresholded_panel_follows_threshold():
+    prob = np.zeros(GRID.shape, np.float32)
+    prob[BLOCK] = 0.3
+    image = np.zeros((64, 128, 3), np.uint8)
+    high = viz.render_prediction(image, prob, GRID, threshold=0.5)
+    low = viz.render_prediction(image, prob, GRID, threshold=0.2)
+    assert _close(_at(high, "mask", BLOCK_X, BLOCK_Y), viz.BEV_BACKGROUND)
+    assert _close(_at(low, "mask", BLOCK_X, BLOCK_Y), viz.MASK_COLOUR)
+    assert low.titles["mask"] == "vehicle: P > 0.2 (16 cells)" and "P > 0.2" in low.legend[0]
+    # The probability panel does not depend on the threshold.
+    assert np.array_equal(_at(high, "prob", BLOCK_X, BLOCK_Y), _at(low, "prob", BLOCK_X, BLOCK_Y))
+
+
+def test_title_is_drawn():
+    image, prob = np.zeros((64, 128, 3), np.uint8), np.zeros(GRID.shape)
+    plain = viz.prediction_picture(image, prob, GRID)
+    titled = viz.prediction_picture(image, prob, GRID, title="frame 7")
+    assert plain.shape == titled.shape
+    band = slice(0, 30)  # the figure title's band
+    assert (plain[band] == 255).all() and not (titled[band] == 255).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"prob": np.zeros((1, 40, 40))}, r"prob must be one \(R, C\) BEV map, got shape \(1, 40, 40\)"),
+        ({"prob": np.zeros((30, 40))}, r"prob has shape \(30, 40\) but the grid is 40×40"),
+        ({"image": np.zeros((64, 128))}, r"image must be an RGB frame.*got shape \(64, 128\)"),
+        ({"image": torch.zeros(4, 64, 128)}, r"image must be an RGB frame.*got shape \(4, 64, 128\)"),
+        ({"threshold": 1.5}, r"threshold must be a probability in \[0, 1\], got 1.5"),
+        ({"ranges_m": (200,)}, r"ranges_m=\(200,\): range 200 m does not fit the 40×40 grid"),
+    ],
+    ids=["prob-3d", "prob-vs-grid", "image-2d", "image-4-channels", "threshold", "ranges"],
+)
+def test_prediction_picture_rejects_bad_input(kwargs, message):
+    args = {"image": np.zeros((64, 128, 3), np.uint8), "prob": np.zeros((40, 40)), "grid": GRID, **kwargs}
+    with pytest.raises(ValueError, match=message) as err:
+        viz.prediction_picture(**args)
+    assert str(err.value).startswith("prediction_picture: ")
+
+
+def test_validation_picture_panels_and_colours():
+    target = torch.zeros(GRID.shape)
+    logits = torch.full(GRID.shape, -6.0)
+    target[BLOCK] = 1  # TP block
+    logits[BLOCK] = 6.0
+    logits[30:34, 4:8] = 6.0  # FP block: continuous centre (32, 6) → 30 m behind, 35 m left
+    target[4:8, 4:8] = 1  # FN block: 35 m ahead, 35 m left
+    image = torch.rand(3, 64, 128)
+    pic = viz.render_validation(image, target, logits, GRID, title="0000000003 (step 2)")
+    assert pic.image.shape == (416, 1638, 3)
+    assert viz.validation_picture(torch.rand(3, 320, 640), target, logits, GRID).shape == pic.image.shape
+    fp, fn = GRID.pixel_to_metric(32.0, 6.0), GRID.pixel_to_metric(6.0, 6.0)
+    assert _close(_at(pic, "overlay", BLOCK_X, BLOCK_Y), viz.TP_COLOUR)
+    assert _close(_at(pic, "overlay", *fp), viz.FP_COLOUR)
+    assert _close(_at(pic, "overlay", *fn), viz.FN_COLOUR)
+    assert _close(_at(pic, "overlay", -35.0, -35.0), viz.BEV_BACKGROUND)
+    assert _close(_at(pic, "truth", *fn), viz.MASK_COLOUR)
+    assert _close(_at(pic, "truth", *fp), viz.BEV_BACKGROUND)
+    assert _close(_at(pic, "prob", *fp), _viridis(1 / (1 + np.exp(-6.0))))
+    assert pic.titles["overlay"] == "logit > 0 vs truth: IoU 0.33"  # 16 / (16 + 16 + 16)
+    assert pic.titles["truth"] == "ground truth (32 cells)"
+    assert pic.legend[:4] == ("true positive", "false positive", "false negative", "ground truth")
+    assert "range squares 100/50/20 m" in pic.legend
+    with pytest.raises(ValueError, match=r"validation_picture: logits has shape \(20, 40\)"):
+        viz.validation_picture(image, target, logits[:20], GRID)
+    with pytest.raises(ValueError, match=r"validation_picture: target must be one \(R, C\) BEV map"):
+        viz.validation_picture(image, target[None], logits, GRID)
+
+
+def _item(size: tuple[int, int]) -> dict:
+    seg = torch.zeros(1, *GRID.shape)
+    seg[0][BLOCK] = 1
+    center = torch.zeros(1, *GRID.shape)
+    center[0, 6, 28] = 1.0
+    return {
+        "image": torch.rand(3, *size),
+        "bev_seg": seg,
+        "center": center,
+        "offset": torch.zeros(2, *GRID.shape),
+        "boxes": torch.tensor([[BLOCK_X, BLOCK_Y, -1.3, 4.5, 1.8, 1.5, 0.0]]),
         "stem": "0000000042",
     }
-    pic = viz.show_sample(item)
-    assert pic.shape == (640 + 6 + 26 + 400, 1280, 3)
-    path = viz.save_png(tmp_path / "sub" / "pic.png", pic)
-    np.testing.assert_array_equal(cv2.imread(str(path))[..., ::-1], pic)
+
+
+def test_show_sample_panels_and_save_png(tmp_path: Path):
+    pic = viz.render_sample(_item((64, 128)), grid=GRID)
+    assert pic.image.shape == (1010, 1148, 3)
+    assert viz.show_sample(_item((640, 1280)), grid=GRID).shape == pic.image.shape
+    assert _close(_at(pic, "seg", BLOCK_X + 3, BLOCK_Y + 3), viz.MASK_COLOUR)
+    assert _close(_at(pic, "seg", -35.0, 35.0), viz.BEV_BACKGROUND)
+    assert _close(_at(pic, "center", BLOCK_X, BLOCK_Y), _viridis(1.0), tol=40)
+    assert _close(_at(pic, "offset", BLOCK_X, BLOCK_Y), _viridis(0.0))
+    assert pic.titles["frame"] == "upright frame (128×64 px) with 1 3D boxes"
+    assert pic.titles["seg"] == "bev_seg (16 vehicle cells)"
+    assert pic.legend[:2] == ("vehicle target (bev_seg)", "vehicle box footprint")
+    path = viz.save_png(tmp_path / "sub" / "pic.png", pic.image)
+    np.testing.assert_array_equal(cv2.imread(str(path))[..., ::-1], pic.image)
     with pytest.raises(ValueError, match="PNG"):
-        viz.save_png(tmp_path / "pic.jpg", pic)
+        viz.save_png(tmp_path / "pic.jpg", pic.image)
+
+
+def test_show_sample_rejects_maps_off_the_grid():
+    item = _item((64, 128))
+    with pytest.raises(
+        ValueError, match=r"show_sample: bev_seg has shape \(40, 40\) but the grid is 200×200"
+    ):
+        viz.show_sample(item)  # the default grid is the reference 200 × 200
+    item["offset"] = torch.zeros(1, *GRID.shape)
+    with pytest.raises(
+        ValueError, match=r"show_sample: offset has shape \(1, 40, 40\), expected \(2, 40, 40\)"
+    ):
+        viz.show_sample(item, grid=GRID)
+
+
+def test_the_input_panel_names_the_size_of_the_frame_as_read():
+    grid = BEVGrid(rows=40, cols=40, resolution=2.5)
+    small = np.zeros((64, 128, 3), np.uint8)  # e.g. predict's reduced display copy of a 2048 × 1024 frame
+    prob = np.zeros((40, 40), np.float32)
+    assert viz.render_prediction(small, prob, grid).titles["input"] == "input (128×64 px)"
+    named = viz.render_prediction(small, prob, grid, input_size=(2048, 1024))
+    assert named.titles["input"] == "input (2048×1024 px)"

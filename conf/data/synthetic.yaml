@@ -6,6 +6,9 @@ version: initial
 # per device: under DDP every process loads batch_size frames
 batch_size: 4
 num_workers: 0
+# seconds a loader waits for a worker's next batch before it stops with an error naming this key
+# (0: no limit); only with num_workers > 0
+timeout: 120
 pin_memory: false
 persistent_workers: false
 target_mode: legacy
@@ -14,6 +17,25 @@ grid: ${grid}
 # (H, W) the frames are resized to, each divisible by 16; null keeps 640×1280
 image_size: null
 classes: [vehicle]
+# label name → class group (vehicle, pedestrian) or null (ignored on purpose); exact match, case included. Names
+# not listed are ignored and reported in one warning per split, and by `python -m bev360.data verify`. Add one
+# with e.g. +data.class_map.car=vehicle. Default: the reference's classes, Car/Bus/Truck = the benchmark's "Car"
+# (bev360.data.targets.DEFAULT_CLASS_MAP; Cyclist/Pole/Tree are the synthetic set's distractors)
+class_map:
+  Car: vehicle
+  Bus: vehicle
+  Truck: vehicle
+  Pedestrian: pedestrian
+  Cyclist: null
+  Pole: null
+  Tree: null
+# plausibility limits of every label line, metres (bev360.data.layout.LabelLimits): each size h w l in
+# (0, max_size_m], centre |x|, |y| <= max_xy_m and |z| <= max_z_m, all finite; a line past them is an error
+# naming its file and line
+label_limits:
+  max_size_m: 30.0
+  max_xy_m: 200.0
+  max_z_m: 20.0
 shuffle_train: true
 # keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
 cache: false

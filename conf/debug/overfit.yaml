@@ -1,5 +1,6 @@
 # @package _global_
-# Overfit one training batch (validation runs on that same batch): the loss must fall and IoU rise.
+# Overfit one training batch: the training loss must fall. (Lightning 2's overfit_batches validates on the first
+# batch of the held-out split, not on the training batch, so val IoU shows generalisation, not the overfit.)
 defaults:
   - override /trainer: cpu
   - override /logger: csv

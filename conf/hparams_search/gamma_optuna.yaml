@@ -25,7 +25,12 @@ hydra:
   sweeper:
     study_name: gamma_optuna
     # null: sqlite:///<paths.log_dir>/optuna/<study_name>.db; journal:<file> for workers > 1 on one machine;
-    # postgresql+psycopg2://user@host/db for several machines (each runs the same command)
+    # postgresql+psycopg2://user@host/db for several machines (each runs the same command).
+    # A password never goes into this file or onto the command line as text: write it as an interpolation,
+    #   'hydra.sweeper.storage=postgresql+psycopg2://user:${oc.env:BEV360_STORAGE_PASSWORD}@host/db'
+    # (single quotes, so the shell leaves ${...} alone), with BEV360_STORAGE_PASSWORD exported. The run's
+    # .hydra/*.yaml keep the interpolation, not the password; tables, logs and the dashboard hint show it as ***,
+    # and the workers receive the URL through their environment, not their command line.
     storage: null
     direction: maximize
     # total finished trials (the paper's grid has 8 points; TPE needs a few more to beat it)
@@ -36,6 +41,14 @@ hydra:
     timeout: null
     # failed trials in one call before the sweep stops with an error (null: n_trials)
     max_failures: null
+    # a worker that dies mid-trial: on a journal or SQLite file its lease lock (beside the file) is freed at once;
+    # on a database its heartbeats (every heartbeat_interval s) stop and the trial is failed after grace_period s.
+    # Either way a copy of the trial is queued again, at most max_retry times, and the next worker runs it.
+    heartbeat_interval: 30
+    grace_period: 120
+    max_retry: 3
+    # seconds to wait for a SQLite file locked by another process; then the sweep stops with exit status 2
+    storage_timeout: 60
     # with a seed, trial n samples with seed + n; constant_liar spreads parallel workers' TPE suggestions
     sampler:
       _target_: optuna.samplers.TPESampler

@@ -10,6 +10,12 @@ ranges_m: [100, 50, 20]
 # every N-th validation step renders a BEV picture (0: never)
 viz_every_n_val_steps: 50
 channels_last: true
+# InstanceNorm through F.group_norm on channels_last CPU input: ~0.75x the norm time, agrees to ~2e-5 but not bit
+# for bit, so off by default to keep the published figures (bev360.models.norms.InstanceNorm2d)
+fast_instance_norm: false
+# an optimizer step whose loss or gradient is NaN/inf is skipped (counted as train/skipped_steps); this many in a row
+# stop the run with an error (bev360.guards.NonFiniteTrainingError)
+max_consecutive_skipped_steps: 3
 scheduler_interval: step
 # OneCycle total = estimated optimizer steps + this (the reference: 100)
 scheduler_extra_steps: ${compat.scheduler_extra_steps}

@@ -4,10 +4,16 @@ Usage::
 
     python -m bev360.bench experiment=paper_dense_rn101 [bench.out=F.json] [bench.timing=false] \
         [bench.batch=B] [bench.device=cpu|cuda] [bench.precisions=[fp32,bf16]] [bench.repeats=N] \
-        [bench.image_size=[H,W]] [bench.keep_pretrained=true] [any other train.yaml override]
+        [bench.image_size=[H,W]] [bench.keep_pretrained=true] [bench.runtimes=[torch,onnxruntime]] \
+        [any other train.yaml override]
 
 A Hydra app on ``conf/bench.yaml``, which composes ``conf/train.yaml`` and adds the ``bench`` options (``--help``
 lists them). Figures are measurements, not pass/fail checks.
+
+Runtimes: ``torch`` times the network at each of ``bench.precisions`` on ``bench.device``; ``onnxruntime`` exports
+the deployed network (evaluation mode, random flips off) to a temporary ONNX file with the exporter of
+``bev360.export`` and times it in onnxruntime on the CPU (``CPUExecutionProvider``, fp32, as many intra-op threads
+as torch uses), beside the largest |Δ| of its ``seg`` logits against torch fp32 on the timed batch.
 """
 
 from __future__ import annotations
@@ -30,12 +36,15 @@ from omegaconf import DictConfig
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from bev360.config import CONFIG_DIR
+from bev360.config import CONFIG_DIR, check_config
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.metrics import count_parameters
 from bev360.models.net import BEVNet, build_net
 
 PRECISIONS = ("fp32", "bf16")
+RUNTIMES = ("torch", "onnxruntime")
+#: Key of the onnxruntime figures in ``result["timing"]`` (beside the torch precisions).
+ORT_KEY = "onnxruntime"
 PART_NAMES = ("backbone", "neck", "sampler")
 
 
@@ -50,8 +59,13 @@ def run_bench(
     repeats: int = 5,
     timing: bool = True,
     warmup: int = 1,
+    runtimes: Sequence[str] = ("torch",),
 ) -> dict[str, Any]:
-    """Benchmark the net of a Hydra ``model`` node (or a ready BEVNet) and return the figures as a dict."""
+    """Benchmark the net of a Hydra ``model`` node (or a ready BEVNet) and return the figures as a dict.
+
+    ``runtimes``: ``torch`` (each of ``precisions`` on ``device``) and/or ``onnxruntime`` (an fp32 ONNX export run
+    on the CPU); their figures share ``result["timing"]``, keyed by precision and ``"onnxruntime"``.
+    """
     h, w = int(image_size[0]), int(image_size[1])
     if h % 16 or w % 16:
         raise ValueError(f"bench image_size must be divisible by 16, got {(h, w)}")
@@ -60,6 +74,9 @@ def run_bench(
     bad = [p for p in precisions if p not in PRECISIONS]
     if bad:
         raise ValueError(f"bench.precisions {bad} unknown; use a subset of {list(PRECISIONS)}")
+    bad = [r for r in runtimes if r not in RUNTIMES]
+    if bad or not runtimes:
+        raise ValueError(f"bench.runtimes {list(runtimes)}: use a non-empty subset of {list(RUNTIMES)}")
     dev = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("bench.device=cuda but no CUDA device is available; use bench.device=cpu")
@@ -101,12 +118,59 @@ def run_bench(
     result["memory_method"] = "cuda_max_memory_allocated" if dev.type == "cuda" else "cpu_peak_rss_sampled"
     image_b = torch.rand(batch, 3, h, w, device=dev)
     targets = _random_targets(batch, rows, cols, dev)
-    result["timing"] = {
-        precision: _time_precision(net, loss_fn, image1, image_b, targets, dev, precision, repeats, warmup)
-        for precision in precisions
-    }
+    timings: dict[str, Any] = {}
+    if "torch" in runtimes:
+        for precision in precisions:
+            timings[precision] = _time_precision(
+                net, loss_fn, image1, image_b, targets, dev, precision, repeats, warmup
+            )
     net.eval()
+    if "onnxruntime" in runtimes:
+        timings[ORT_KEY] = _time_onnxruntime(net, image1.cpu(), image_b.cpu(), repeats, warmup)
+    result["timing"] = timings
+    result["runtimes"] = list(runtimes)
     return result
+
+
+def _time_onnxruntime(
+    net: BEVNet, image1: Tensor, image_b: Tensor, repeats: int, warmup: int
+) -> dict[str, Any]:
+    """Export a deployed CPU copy of ``net`` to a temporary ONNX file; latency, throughput, memory in onnxruntime."""
+    import copy
+    import tempfile
+
+    from bev360.export import onnx_runner, reference_outputs, save_onnx
+
+    cpu_net = copy.deepcopy(net).float().cpu().deploy()
+    threads = torch.get_num_threads()
+    cpu = torch.device("cpu")
+    with tempfile.TemporaryDirectory(prefix="bev360-bench-") as tmp:
+        t0 = time.perf_counter()
+        path = save_onnx(cpu_net, image1.shape[-2:], Path(tmp) / "bench.onnx")
+        export_s = time.perf_counter() - t0
+        run = onnx_runner(path, threads=threads)
+        delta = float(
+            (torch.from_numpy(run(image_b)[0]) - reference_outputs(cpu_net, image_b)[0]).abs().max()
+        )
+        lat, mem_infer = measure_peak(
+            cpu, lambda: _times(lambda: run(image1), cpu, contextlib.nullcontext, repeats, warmup)
+        )
+        thr = _times(lambda: run(image_b), cpu, contextlib.nullcontext, repeats, warmup)
+        size = path.stat().st_size
+    return {
+        "latency_ms_median": 1e3 * statistics.median(lat),
+        "latency_ms_iqr": 1e3 * _iqr(lat),
+        "throughput_img_s": image_b.shape[0] / statistics.median(thr),
+        "train_step_s_median": None,
+        "peak_mem_infer_mb": mem_infer / 2**20,
+        "peak_mem_train_mb": None,
+        "device": "cpu",
+        "precision": "fp32",
+        "threads": threads,
+        "onnx_mb": size / 2**20,
+        "export_s": export_s,
+        "seg_max_abs_diff_vs_torch_fp32": delta,
+    }
 
 
 def _time_precision(
@@ -311,6 +375,8 @@ def bench_from_config(cfg: Any) -> dict[str, Any]:
         raise KeyError(
             "bench_from_config needs the `bench` options: compose conf/bench.yaml, not conf/train.yaml"
         )
+    # Before anything is built: every _target_ registered, every value of its declared type.
+    check_config(cfg, source="the composed bench config")
     if not opts["keep_pretrained"] and cfg.model.backbone.get("pretrained") is not None:
         # Cost does not depend on the weights; never download or read a checkpoint just to time a net.
         with open_dict(cfg):
@@ -329,6 +395,7 @@ def bench_from_config(cfg: Any) -> dict[str, Any]:
         repeats=int(opts["repeats"]),
         timing=bool(opts["timing"]),
         warmup=int(opts["warmup"]),
+        runtimes=list(opts["runtimes"]),
     )
     result["backbone"] = cfg.model.backbone.get("name")
     sampler_target = str(cfg.model.sampler.get("_target_", ""))
@@ -360,13 +427,25 @@ def format_table(result: dict[str, Any]) -> str:
             f"{'train s':>10}{'mem inf MB':>12}{'mem trn MB':>12}"
         )
         for name, t in result["timing"].items():
+            label = "ort fp32" if name == ORT_KEY else name
             lines.append(
-                f"{name:<10}{t['latency_ms_median']:>12.1f}{t['latency_ms_iqr']:>10.1f}"
-                f"{t['throughput_img_s']:>12.2f}{t['train_step_s_median']:>10.2f}"
-                f"{t['peak_mem_infer_mb']:>12.0f}{t['peak_mem_train_mb']:>12.0f}"
+                f"{label:<10}{t['latency_ms_median']:>12.1f}{t['latency_ms_iqr']:>10.1f}"
+                f"{t['throughput_img_s']:>12.2f}{_cell(t['train_step_s_median'], 10, '.2f')}"
+                f"{t['peak_mem_infer_mb']:>12.0f}{_cell(t['peak_mem_train_mb'], 12, '.0f')}"
             )
         lines.append(f"memory: {result['memory_method']}")
+        ort = result["timing"].get(ORT_KEY)
+        if ort:
+            lines.append(
+                f"ort fp32: onnxruntime CPUExecutionProvider, {ort['threads']} threads, inference only; "
+                f"ONNX {ort['onnx_mb']:.1f} MB exported in {ort['export_s']:.1f} s; "
+                f"seg max |Δ| vs torch fp32 {ort['seg_max_abs_diff_vs_torch_fp32']:.1e}"
+            )
     return "\n".join(lines)
+
+
+def _cell(value: float | None, width: int, spec: str) -> str:
+    return f"{'–':>{width}}" if value is None else f"{value:>{width}{spec}}"
 
 
 def bench(cfg: Any) -> dict[str, Any]:

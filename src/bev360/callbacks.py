@@ -1,14 +1,18 @@
-"""Lightning callbacks of a bev360 run: BEV pictures for the loggers, per-rank RNG state in checkpoints; and the
-process-wide torch settings a run applies before fitting (warn-only determinism, float32 matmul precision,
-per-rank random streams).
+"""Lightning callbacks of a bev360 run: BEV pictures for the loggers, per-rank RNG state in checkpoints, mid-epoch
+resume points and atomic checkpoint writes; and the process-wide torch settings a run applies before fitting
+(warn-only determinism, float32 matmul precision, per-rank random streams).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import random
+import time
+import uuid
 import warnings
 from collections.abc import Mapping
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -17,44 +21,27 @@ import lightning as L
 import numpy as np
 import torch
 import torch.distributed as dist
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import WandbLogger
 from torch import Tensor
 
-from bev360.viz import bev_overlay
-
-
-def bev_picture(image: Tensor, target: Tensor, logits: Tensor) -> np.ndarray:
-    """(H, R+R', 3) uint8 RGB strip: input frame | ground truth | P(vehicle) | TP/FP/FN overlay.
-
-    ``image`` is (3, H, W) in [0, 1], ``target`` and ``logits`` are (R, C) BEV maps; a cell is predicted when
-    its logit is > 0, as RangeIoU counts it. The frame is scaled to the BEV height; the overlay is
-    ``bev360.viz.bev_overlay`` (TP green, FP red, FN blue, ego cell white).
-    """
-    if image.ndim != 3 or image.shape[0] != 3:
-        raise ValueError(f"bev_picture: image must be (3, H, W), got {tuple(image.shape)}")
-    if target.shape != logits.shape or target.ndim != 2:
-        raise ValueError(
-            f"bev_picture: target {tuple(target.shape)} and logits {tuple(logits.shape)} must be equal (R, C)"
-        )
-    rows, cols = target.shape
-    frame: np.ndarray = (image.clamp(0, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
-    width = max(1, round(frame.shape[1] * rows / frame.shape[0]))
-    frame = cv2.resize(frame, (width, rows), interpolation=cv2.INTER_AREA)
-    gt = target.numpy() > 0.5
-    pred = logits.numpy() > 0
-    prob = (torch.sigmoid(logits).numpy() * 255).astype(np.uint8)
-    gt_img = np.repeat((gt * 255).astype(np.uint8)[..., None], 3, axis=2)
-    prob_img = np.repeat(prob[..., None], 3, axis=2)
-    overlay = bev_overlay(pred, gt)
-    sep = np.full((rows, 2, 3), 128, dtype=np.uint8)
-    return np.concatenate([frame, sep, gt_img, sep, prob_img, sep, overlay], axis=1)
+from bev360.geometry.grid import REFERENCE_RANGES_M, BEVGrid
+from bev360.viz import validation_picture
 
 
 class BEVPictureLogger(L.Callback):
     """Renders the BEV pictures BEVLitModule returns from validation steps (``outputs["viz"]``).
 
-    Each picture is written as a PNG under ``dirpath`` (default: ``<trainer.default_root_dir>/bev``) and sent to
-    every W&B logger with ``log_image`` under the key ``val/bev``. Rank 0 only.
+    Each picture is ``bev360.viz.validation_picture`` (input | ground truth | P(vehicle) | TP/FP/FN, titled
+    with the frame's stem and the step), written as a PNG under ``dirpath`` (default:
+    ``<trainer.default_root_dir>/bev``) and sent to every W&B logger with ``log_image`` under the key
+    ``val/bev``. Rank 0 only.
+
+    The BEV axes are in metres of the module's output grid, ``pl_module.grid`` (BEVLitModule has one). Only a
+    module without a ``grid`` attribute (or with ``grid=None``) falls back to a grid of the map's shape over
+    the reference 100 m square (resolution 100 m / the larger side), with a warning once per callback.
     """
 
     def __init__(self, dirpath: str | Path | None = None) -> None:
@@ -62,11 +49,33 @@ class BEVPictureLogger(L.Callback):
         self.dirpath = Path(dirpath) if dirpath is not None else None
         #: Paths of the PNGs written so far, oldest first.
         self.paths: list[Path] = []
+        self._warned_grid = False
 
     @property
     def last_path(self) -> Path | None:
         """The most recent picture, or None."""
         return self.paths[-1] if self.paths else None
+
+    def _grid(self, pl_module: L.LightningModule, target: Tensor) -> BEVGrid:
+        """``pl_module.grid``, or (none there) a grid of ``target``'s shape over the reference 100 m square."""
+        grid = getattr(pl_module, "grid", None)
+        if isinstance(grid, BEVGrid):
+            return grid
+        if grid is not None:
+            raise TypeError(
+                f"BEVPictureLogger: {type(pl_module).__name__}.grid is a {type(grid).__name__}, expected a "
+                "bev360.geometry.grid.BEVGrid (the module's output grid)"
+            )
+        rows, cols = (int(n) for n in target.shape[-2:])
+        fallback = BEVGrid(rows=rows, cols=cols, resolution=REFERENCE_RANGES_M[0] / max(rows, cols))
+        if not self._warned_grid:
+            self._warned_grid = True
+            warnings.warn(
+                f"BEVPictureLogger: {type(pl_module).__name__} has no grid attribute; the BEV pictures assume a "
+                f"{rows}×{cols} grid at {fallback.resolution:g} m over the reference 100 m square",
+                stacklevel=2,
+            )
+        return fallback
 
     def on_validation_batch_end(
         self,
@@ -81,14 +90,17 @@ class BEVPictureLogger(L.Callback):
         if not trainer.is_global_zero or not isinstance(outputs, Mapping) or "viz" not in outputs:
             return
         viz = outputs["viz"]
-        picture = bev_picture(viz["image"], viz["target"], viz["logits"])
+        stem = viz.get("stem", "")
+        title = f"{stem} (step {trainer.global_step})" if stem else f"step {trainer.global_step}"
+        grid = self._grid(pl_module, viz["target"])
+        picture = validation_picture(viz["image"], viz["target"], viz["logits"], grid, title=title)
         dirpath = self.dirpath or Path(trainer.default_root_dir) / "bev"
         dirpath.mkdir(parents=True, exist_ok=True)
         path = dirpath / f"val_step{trainer.global_step:06d}_batch{batch_idx:04d}.png"
         if not cv2.imwrite(str(path), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
             raise OSError(f"BEVPictureLogger could not write {path}; check callbacks.bev_picture.dirpath")
         self.paths.append(path)
-        caption = f"{viz.get('stem', '')} step {trainer.global_step}: frame | GT | P(vehicle) | TP green FP red FN blue"
+        caption = f"{title}: input | ground truth | P(vehicle) | TP green, FP red, FN blue"
         for logger in trainer.loggers:
             if isinstance(logger, WandbLogger):
                 logger.log_image(key="val/bev", images=[picture], step=trainer.global_step, caption=[caption])
@@ -100,6 +112,8 @@ class RNGStateCheckpoint(L.Callback):
     Lightning restores model, optimizer, scheduler and loop state but not the generators, so without this the
     shuffled data order and any sampling (pillars, flips, dropout) after a resume would differ from an
     uninterrupted run. States are stored as tensors, so checkpoints still load with ``weights_only=True``.
+    A mid-epoch resume composes with it: the train loader rebuilds its place in the epoch without drawing from
+    these generators (``bev360.data.datamodule.BEVDataLoader``), so the next step's draws are the stored ones.
 
     Under several processes every rank's states are gathered into the checkpoint (``"ranks"``, one entry per
     global rank; the top-level keys are rank 0's, as in a single-process checkpoint) and each rank restores its
@@ -140,6 +154,140 @@ class RNGStateCheckpoint(L.Callback):
                 f"{dist.get_world_size()}; the resume is not exact",
                 stacklevel=2,
             )
+
+
+class ResumableModelCheckpoint(ModelCheckpoint):
+    """``ModelCheckpoint`` that also writes ``last.ckpt`` inside an epoch: every ``every_n_train_steps`` optimizer
+    steps and/or every ``train_time_interval`` (seconds, or a timedelta) of training, so a killed run resumes
+    from there (``ckpt_path=last``). Both None (the default): only the end-of-epoch checkpoints, as before.
+
+    Unlike Lightning's own triggers of the same names, these only add resume points: the best-``monitor`` files are
+    still chosen at the end of each validation, on fresh metrics (Lightning's replace the per-epoch save and, while
+    the monitored value does not exist yet, i.e. all of the first epoch, wait for the next validation). A point is
+    written only right after an optimizer step (never inside a gradient-accumulation window, whose gradients a
+    checkpoint does not hold), and not on an epoch's last batch, whose end-of-epoch save follows.
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        every_n_train_steps: int | None = None,
+        train_time_interval: float | timedelta | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if every_n_train_steps is not None and (
+            isinstance(every_n_train_steps, bool)
+            or not isinstance(every_n_train_steps, int)
+            or every_n_train_steps < 0
+        ):
+            raise ValueError(
+                f"callbacks.model_checkpoint.every_n_train_steps={every_n_train_steps!r}: use a whole number of "
+                "optimizer steps >= 1, or null (0 is null too) for end-of-epoch checkpoints only"
+            )
+        seconds = (
+            train_time_interval.total_seconds()
+            if isinstance(train_time_interval, timedelta)
+            else train_time_interval
+        )
+        if seconds is not None and (
+            isinstance(seconds, bool)
+            or not isinstance(seconds, (int, float))
+            or not math.isfinite(seconds)
+            or seconds <= 0
+        ):
+            raise ValueError(
+                f"callbacks.model_checkpoint.train_time_interval={train_time_interval!r}: use a number of seconds > 0, "
+                "or null for no time-based resume points"
+            )
+        super().__init__(*args, **kwargs)
+        #: Optimizer steps between mid-epoch ``last.ckpt`` writes (0: none).
+        self.resume_every_n_steps = int(every_n_train_steps or 0)
+        #: Seconds of training between mid-epoch ``last.ckpt`` writes (None: none).
+        self.resume_interval_s = None if seconds is None else float(seconds)
+        self._last_resume_time: float | None = None
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Start the clock of the time-based resume points."""
+        super().on_train_start(trainer, pl_module)
+        self._last_resume_time = time.monotonic()
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        """Write ``last.ckpt`` when a step or time resume point is due (see the class docstring)."""
+        super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+        due = self.resume_every_n_steps > 0 and trainer.global_step % self.resume_every_n_steps == 0
+        if self.resume_interval_s is not None:
+            started = self._last_resume_time
+            elapsed = started is not None and time.monotonic() - started >= self.resume_interval_s
+            # One decision for every rank (rank 0's clock), or the ranks would disagree about a collective save.
+            due = bool(trainer.strategy.broadcast(elapsed)) or due
+        stepped = (batch_idx + 1) % trainer.accumulate_grad_batches == 0
+        last_batch = bool(getattr(trainer.fit_loop.epoch_loop.batch_progress, "is_last_batch", False))
+        if not due or not stepped or last_batch or self._should_skip_saving_checkpoint(trainer):
+            return
+        self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        self._last_resume_time = time.monotonic()
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Writes each local checkpoint to a temporary file in its own folder, fsyncs it and renames it over the target.
+
+    Lightning's write (``cloud_io._atomic_save``) stages the file through fsspec in the system temporary folder and
+    moves it into place: across file systems that move is a copy, which a killed process leaves half written, and
+    nothing is fsynced. Here a crash or a full disk mid-write leaves the previous checkpoint as it was and no
+    temporary file behind. Remote URLs keep Lightning's write.
+    """
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None
+    ) -> None:
+        """``torch.save`` to ``.<name>.<pid>.<random>.tmp`` beside ``path``, fsync, ``os.replace``; removed on failure."""
+        if storage_options is not None or not _is_local_file_protocol(path):
+            super().save_checkpoint(checkpoint, path, storage_options)
+            return
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+        # O_EXCL: never write into another file; mode 0o666 less the umask, like any new file.
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            with os.fdopen(fd, "wb") as file:
+                torch.save(checkpoint, file)
+                file.flush()
+                os.fsync(file.fileno())  # the bytes are on disk before the name points at them
+            os.replace(tmp, target)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        _fsync_dir(target.parent)
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Persist a rename in ``folder`` (POSIX: fsync the directory); a no-op where directories cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a directory; the rename itself has happened
+    finally:
+        os.close(fd)
+
+
+class AtomicCheckpoints(L.Callback):
+    """Makes the trainer write checkpoints through ``AtomicCheckpointIO`` (set up before anything is saved).
+
+    A callback rather than a ``trainer.plugins`` entry so that it holds under every trainer config (``trainer=ddp``
+    lists its own plugins); a checkpoint IO chosen explicitly (any other class) is left in place.
+    """
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """Swap Lightning's default ``TorchCheckpointIO`` for ``AtomicCheckpointIO``."""
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
+            trainer.strategy.checkpoint_io = AtomicCheckpointIO()
 
 
 def _distributed() -> bool:

@@ -13,8 +13,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from bev360.config import check_config
 from bev360.lit_module import CONFIG_KEY, BEVLitModule
 from bev360.record import RunRecord
+from bev360.registry import check_targets
 from bev360.runs import (
     CHOICES_KEY,
     CONFIG_DIR,
@@ -48,25 +50,34 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         ) from err
 
 
-def run_config_for(cfg: DictConfig, checkpoint: dict[str, Any]) -> DictConfig:
+def run_config_for(
+    cfg: DictConfig, checkpoint: dict[str, Any], ckpt_path: str | Path | None = None
+) -> DictConfig:
     """The config to rebuild from: model, grid, camera and data from the checkpoint, the rest from ``cfg``.
 
     A ``data=...`` group override evaluates on that data instead; ``data.<key>=...`` overrides are applied on top
-    of the checkpoint's data node. Checkpoints without a stored config use ``cfg`` as composed.
+    of the checkpoint's data node. Checkpoints without a stored config use ``cfg`` as composed. The stored config
+    is data: it is refused, before anything is read from it, if any ``_target_`` in it is not registered
+    (:func:`bev360.registry.check_targets`).
     """
+    path = ckpt_path if ckpt_path is not None else cfg.ckpt_path
     stored = checkpoint.get(CONFIG_KEY)
     if stored is None:
-        log.warning(f"{cfg.ckpt_path} carries no run config: building the model from the eval config")
+        log.warning(f"{path} carries no run config: building the model from the eval config")
         return cfg
+    if not isinstance(stored, dict):
+        raise TypeError(
+            f"checkpoint {path}: `{CONFIG_KEY}` is a {type(stored).__name__}, not the config mapping bev360.train "
+            "stores; use a checkpoint written by bev360.train"
+        )
+    check_targets(stored, source=f"checkpoint {path} (stored config `{CONFIG_KEY}`)")
     stored_cfg = OmegaConf.create(stored)
     merged = cfg.copy()
     overrides = _task_overrides()
     data_group = any(o.lstrip("+~").split("=")[0] == "data" for o in overrides)
     for key in ("model", "grid", "camera") + (() if data_group else ("data",)):
         if key not in stored_cfg:
-            raise KeyError(
-                f"checkpoint {cfg.ckpt_path} config lacks `{key}`; it was not written by bev360.train"
-            )
+            raise KeyError(f"checkpoint {path} config lacks `{key}`; it was not written by bev360.train")
         OmegaConf.update(merged, key, stored_cfg[key], merge=False, force_add=True)
     if not data_group:
         for o in overrides:
@@ -92,7 +103,9 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     if ckpt_path is None:
         raise ValueError("eval needs ckpt_path=/path/to/file.ckpt")
     checkpoint = load_checkpoint(ckpt_path)
-    run_cfg = run_config_for(cfg, checkpoint)
+    run_cfg = run_config_for(cfg, checkpoint, ckpt_path)
+    # Before anything is built: every _target_ registered (eval.yaml's own parts too), every value of its type.
+    check_config(run_cfg, source=f"the eval config rebuilt from checkpoint {ckpt_path}")
     seed = seed_run(cfg.get("seed"))
     datamodule: L.LightningDataModule = instantiate(run_cfg.data)
     model: BEVLitModule = instantiate(run_cfg.model)

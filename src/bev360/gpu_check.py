@@ -104,6 +104,7 @@ def plan(out: Path, python: str = sys.executable) -> list[Step]:
                 "bench.device=cuda",
                 f"bench.batch={batch}",
                 f"bench.precisions=[{','.join(BENCH_PRECISIONS)}]",
+                "bench.runtimes=[torch]",
                 "bench.warmup=3",
                 "bench.repeats=10",
                 f"bench.out={result}",

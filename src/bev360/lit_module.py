@@ -19,12 +19,24 @@ from torchmetrics import MeanMetric
 
 from bev360.callbacks import apply_float32_matmul_precision, offset_rng_by_rank, relax_determinism
 from bev360.geometry import REFERENCE_RANGES_M, BEVGrid, DualFisheyeCamera
+from bev360.guards import (
+    NonFiniteTrainingError,
+    StepGuard,
+    assert_finite_checkpoint,
+    configured_lr,
+    finite_or_raise,
+    likely_causes,
+)
 from bev360.metrics import RangeIoU, count_parameters, eff_score
 from bev360.models.net import BEVNet
+from bev360.models.norms import InstanceNorm2d
 
 #: Config key whose checkpoint entry holds the resolved run config (a plain dict).
 CONFIG_KEY = "bev360_config"
 _PERSISTENT_GRADS_KEY = "bev360_persistent_grads"
+_STEP_GUARD_KEY = "bev360_step_guard"
+#: Checkpoint entries that must hold finite tensors only (``on_save_checkpoint`` refuses to write others).
+_FINITE_KEYS = ("state_dict", "optimizer_states", _PERSISTENT_GRADS_KEY)
 
 
 class BEVLitModule(L.LightningModule):
@@ -56,6 +68,12 @@ class BEVLitModule(L.LightningModule):
             outputs are upsampled back to ``grid``, so targets and IoUs stay on ``grid``. 1 → ``grid`` itself.
             Relative to ``grid``, so it holds for any grid (e.g. the smaller one of ``debug=smoke``).
         lattice_heights: the heights of the sampler's pillars; None → ``grid.heights``.
+        fast_instance_norm: every ``bev360.models.norms.InstanceNorm2d`` of the network keeps a channels_last CPU
+            input channels_last through ``F.group_norm`` (faster on CPU; agrees to ~2e-5, so it is off by default
+            to keep the published figures reproducible).
+        max_consecutive_skipped_steps: an optimizer step whose loss (any micro-batch) or gradient is NaN/inf is
+            skipped and counted (``train/skipped_steps``); this many skipped steps in a row stop the run with
+            ``bev360.guards.NonFiniteTrainingError``.
     """
 
     val_best: Tensor
@@ -80,6 +98,8 @@ class BEVLitModule(L.LightningModule):
         scheduler_extra_steps: int = 0,
         lattice_stride: int = 1,
         lattice_heights: Sequence[float] | None = None,
+        fast_instance_norm: bool = False,
+        max_consecutive_skipped_steps: int = 3,
     ) -> None:
         super().__init__()
         if scheduler_interval not in ("step", "epoch"):
@@ -93,6 +113,11 @@ class BEVLitModule(L.LightningModule):
         if not callable(optimizer):
             raise TypeError(
                 "model.optimizer must be a `_partial_: true` optimizer node (a callable), got a value"
+            )
+        if isinstance(max_consecutive_skipped_steps, bool) or int(max_consecutive_skipped_steps) < 1:
+            raise ValueError(
+                "model.max_consecutive_skipped_steps must be an integer >= 1 (skipped non-finite steps in a row "
+                f"before the run stops), got {max_consecutive_skipped_steps!r}"
             )
         grid = grid if grid is not None else BEVGrid()
         camera = camera if camera is not None else DualFisheyeCamera()
@@ -109,6 +134,8 @@ class BEVLitModule(L.LightningModule):
                 "channels_last": bool(channels_last),
                 "scheduler_interval": scheduler_interval,
                 "scheduler_extra_steps": int(scheduler_extra_steps),
+                "fast_instance_norm": bool(fast_instance_norm),
+                "max_consecutive_skipped_steps": int(max_consecutive_skipped_steps),
             },
             logger=False,
         )
@@ -118,6 +145,9 @@ class BEVLitModule(L.LightningModule):
         )
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
+        for module in self.net.modules():
+            if isinstance(module, InstanceNorm2d):
+                module.channels_last_fast_path = bool(fast_instance_norm)
         self.loss = loss
         self._optimizer_factory = optimizer
         self._scheduler_factory = scheduler
@@ -134,6 +164,8 @@ class BEVLitModule(L.LightningModule):
         self.run_config: dict | None = None
         self._val_steps_seen = 0
         self._pending_grads: dict[str, Tensor] | None = None
+        self._step_guard = StepGuard(limit=int(max_consecutive_skipped_steps))
+        self._non_finite_frames: str | None = None
 
     # ------------------------------------------------------------------ set-up
     def setup(self, stage: str) -> None:
@@ -202,12 +234,59 @@ class BEVLitModule(L.LightningModule):
             if key in losses:
                 self.log(f"train/{key}", losses[key], batch_size=bs)
         loss = losses["loss"]
+        self._step_guard.observe_loss(loss)
         accumulate = self.trainer.accumulate_grad_batches if self._trainer is not None else 1
         if not self.hparams["divide_accumulated_loss"] and accumulate > 1:
             # Lightning divides by accumulate_grad_batches; the reference sums micro-batch gradients
             # (docs/reference.md#quirk-accumulated-loss-not-divided).
             loss = loss * accumulate
         return loss
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        """At an accumulation window's first micro-batch: copy what a skipped step must put back."""
+        if not self._step_guard.window_started():
+            self._step_guard.begin_window(self, keep_grads=not self.hparams["zero_grad"])
+
+    def optimizer_step(
+        self,
+        epoch: int,
+        batch_idx: int,
+        optimizer: Any,
+        optimizer_closure: Callable[[], Any] | None = None,
+    ) -> None:
+        """Run the closure, then step only when every rank saw a finite loss and finite gradients.
+
+        A non-finite window is skipped: no update, buffers (batch-norm statistics) and kept gradients as before the
+        window, the count logged as ``train/skipped_steps``; the global step and the LR schedule still advance.
+        Under a GradScaler (fp16) the scaler itself skips steps with inf gradients (and lowers its scale), so only
+        the loss is checked here and the scaler's skips are not counted (their buffers are put back too).
+        """
+        guard = self._step_guard
+        loss = optimizer_closure() if optimizer_closure is not None else None
+        scaler = getattr(self.trainer.precision_plugin, "scaler", None)
+        finite = guard.window_finite(self, check_grads=scaler is None)
+        # DDP: gradients are already averaged, but a loss is per rank; one rank stepping alone would desynchronise
+        # the replicas, so every rank takes the all-reduced decision.
+        finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
+        lr = configured_lr(self._optimizer_factory, optimizer)
+        precision = str(self.trainer.precision)
+        if finite:
+            scale = scaler.get_scale() if scaler is not None else None
+            optimizer.step(closure=lambda: loss)
+            if scaler is not None and scaler.get_scale() < scale:
+                # the scaler found inf/NaN gradients, skipped the update and lowered its scale: its own skip,
+                # not counted, but the window's batch-norm statistics are put back all the same
+                guard.restore(self)
+            else:
+                guard.end_window()
+                guard.step_taken()
+                finite_or_raise(self, self.global_step, lr, precision)
+        else:
+            guard.restore(self)
+            guard.step_skipped()
+        self.log("train/skipped_steps", float(guard.skipped), on_step=True, on_epoch=False)
+        if guard.exhausted:
+            raise guard.error(self.global_step, lr, precision)
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer: torch.optim.Optimizer) -> None:
         """Zero gradients before each accumulation window, unless ``zero_grad`` is False."""
@@ -221,6 +300,7 @@ class BEVLitModule(L.LightningModule):
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any] | None:
         """Loss and IoU statistics of one batch; every N-th step also the tensors of a BEV picture."""
         out, losses = self._shared_step(batch)
+        self._note_non_finite_loss(losses["loss"], batch)
         bs = batch["image"].shape[0]
         # A frame-weighted mean synced as sums (see _loss_mean), logged as a Metric: computed and reset per epoch.
         mean = self._loss_mean("val")
@@ -235,8 +315,38 @@ class BEVLitModule(L.LightningModule):
             return {"viz": _picture_tensors(batch, out)}
         return None
 
+    def _note_non_finite_loss(self, loss: Tensor, batch: Mapping[str, Any]) -> None:
+        """Remember the frames of the first evaluation batch whose loss is NaN/inf (raised at the epoch's end)."""
+        if self._non_finite_frames is not None or bool(torch.isfinite(loss.detach()).all()):
+            return
+        stems = batch.get("stem")
+        self._non_finite_frames = ", ".join(str(s) for s in stems) if isinstance(stems, Sequence) else "?"
+
+    def _raise_if_non_finite(self, stage: str) -> None:
+        """At an evaluation epoch's end: raise ``NonFiniteTrainingError`` on every rank if any rank saw a NaN/inf loss.
+
+        A NaN logit is no prediction (RangeIoU would count it as "no vehicle"), so no IoU is reported and no
+        checkpoint written. Decided at the epoch's end, once per rank: held-out frames are not padded, so ranks run
+        unequal numbers of evaluation steps and a per-step collective would hang.
+        """
+        frames, self._non_finite_frames = self._non_finite_frames, None
+        trainer = self._trainer
+        bad = frames is not None
+        if trainer is not None:
+            bad = trainer.strategy.reduce_boolean_decision(bad, all=False)
+        if not bad:
+            return
+        where = f"on frames [{frames}]" if frames is not None else "on another process's frames"
+        precision = str(trainer.precision) if trainer is not None else None
+        raise NonFiniteTrainingError(
+            f"the {stage} loss is non-finite (NaN/inf) at global step {self.global_step} {where}: the weights or "
+            "these frames give non-finite outputs. "
+            + likely_causes(configured_lr(self._optimizer_factory, None), precision)
+        )
+
     def on_validation_epoch_end(self) -> None:
         """Log dataset-level IoUs, their bests, the efficiency score and the parameter count."""
+        self._raise_if_non_finite("validation")
         ious = self.val_iou.compute()  # synced across processes by torchmetrics
         self.val_iou.reset()
         if self.trainer.sanity_checking:
@@ -251,6 +361,7 @@ class BEVLitModule(L.LightningModule):
     def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """IoU statistics of one test batch."""
         out, losses = self._shared_step(batch)
+        self._note_non_finite_loss(losses["loss"], batch)
         bs = batch["image"].shape[0]
         # A frame-weighted mean synced as sums (see _loss_mean), logged as a Metric: computed and reset per epoch.
         mean = self._loss_mean("test")
@@ -260,6 +371,7 @@ class BEVLitModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         """Log the test IoUs, per-range precision and recall, efficiency score and parameter count."""
+        self._raise_if_non_finite("test")
         # One compute(): IoUs, precision and recall all from the states synced across processes.
         values = self.test_iou.compute()
         self.test_iou.reset()
@@ -316,17 +428,24 @@ class BEVLitModule(L.LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Store the resolved run config (plain dict) and, without ``zero_grad``, the persisting gradients."""
+        """Store the run config, the skip counters and, without ``zero_grad``, the persisting gradients.
+
+        Refuses (``NonFiniteCheckpointError``) when the weights, buffers, optimizer state or kept gradients hold a
+        NaN/inf: the step guard keeps them finite, so this is the last line should anything get past it.
+        """
         checkpoint[CONFIG_KEY] = self.run_config
+        checkpoint[_STEP_GUARD_KEY] = self._step_guard.state_dict()
         if not self.hparams["zero_grad"]:
             checkpoint[_PERSISTENT_GRADS_KEY] = {
                 name: p.grad.detach().clone() for name, p in self.named_parameters() if p.grad is not None
             }
+        assert_finite_checkpoint(checkpoint, _FINITE_KEYS)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Keep the stored config and the persisting gradients (restored when training starts)."""
+        """Keep the stored config, the skip counters and the persisting gradients (restored when training starts)."""
         if checkpoint.get(CONFIG_KEY) is not None:
             self.run_config = checkpoint[CONFIG_KEY]
+        self._step_guard.load_state_dict(checkpoint.get(_STEP_GUARD_KEY) or {})
         self._pending_grads = checkpoint.get(_PERSISTENT_GRADS_KEY)
 
     def on_train_start(self) -> None:

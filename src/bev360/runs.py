@@ -160,8 +160,16 @@ def hydra_choices() -> dict[str, str]:
     return {str(k): str(v) for k, v in choices.items() if v is not None and not str(k).startswith("hydra/")}
 
 
+class NoLoadableCheckpointError(FileNotFoundError):
+    """``ckpt_path=last`` found checkpoints, but none of them loads."""
+
+
 def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Path | None = None) -> Path:
-    """``last.ckpt`` of the most recent earlier run of ``task_name`` under ``log_dir`` (runs and multiruns)."""
+    """The newest ``last.ckpt`` of an earlier run of ``task_name`` under ``log_dir`` (runs and multiruns) that loads.
+
+    Candidates are tried newest first (by modification time); one that does not load (a run killed while writing
+    it, a full disk, a copy cut short) is skipped with a warning naming the file and the reason.
+    """
     base = Path(log_dir) / task_name
     skip = Path(exclude).resolve() if exclude is not None else None
     found = [
@@ -175,11 +183,49 @@ def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Pat
             f"ckpt_path=last: no {base}/runs/*/checkpoints/last.ckpt found; train `task_name={task_name}` first "
             "or pass ckpt_path=/path/to/file.ckpt"
         )
-    return max(found, key=lambda p: p.stat().st_mtime)
+    skipped = []
+    for path in sorted(found, key=lambda p: p.stat().st_mtime, reverse=True):
+        problem = checkpoint_problem(path)
+        if problem is None:
+            return path
+        log.warning(f"ckpt_path=last: skipping {path}: {problem}")
+        skipped.append(f"{path}: {problem}")
+    listing = "\n".join(f"  {line}" for line in skipped)
+    raise NoLoadableCheckpointError(
+        f"ckpt_path=last: none of the {len(skipped)} last.ckpt files under {base} loads:\n{listing}\n"
+        "Delete the broken files, pass ckpt_path=/path/to/a/good.ckpt (e.g. an epoch_*.ckpt), or start afresh "
+        "without ckpt_path"
+    )
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot resume a run (it does not load, or lacks ``state_dict`` / ``global_step``); None if it can.
+
+    The file is read as data (``torch.load(weights_only=True)``, onto the CPU), so nothing in it runs.
+    """
+    import pickle
+    import zipfile
+
+    import torch
+
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+        return (
+            f"does not load ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else 'no detail'})"
+        )
+    if not isinstance(checkpoint, Mapping):
+        return f"holds a {type(checkpoint).__name__}, not a Lightning checkpoint"
+    missing = [key for key in ("state_dict", "global_step") if key not in checkpoint]
+    if missing:
+        return f"is no Lightning training checkpoint (no {' or '.join(missing)})"
+    if not isinstance(checkpoint["state_dict"], Mapping) or not isinstance(checkpoint["global_step"], int):
+        return "has a malformed state_dict or global_step"
+    return None
 
 
 def resolve_ckpt_path(cfg: DictConfig) -> str | None:
-    """``cfg.ckpt_path`` as a file path: null stays null, ``last`` finds the newest run's last.ckpt."""
+    """``cfg.ckpt_path`` as a file path: null stays null, ``last`` finds the newest earlier run's last.ckpt that loads."""
     path = cfg.get("ckpt_path")
     if path is None:
         return None

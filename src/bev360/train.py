@@ -14,7 +14,8 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from bev360.callbacks import BEVPictureLogger, RNGStateCheckpoint
+from bev360.callbacks import AtomicCheckpoints, BEVPictureLogger, RNGStateCheckpoint
+from bev360.config import check_config
 from bev360.record import HEADLINE_FIELDS, RunRecord
 from bev360.runs import (
     CHOICES_KEY,
@@ -56,6 +57,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     with open_dict(cfg):
         cfg.seed = seed  # the seed actually used, also when drawn at random
     log.info(f"data <{cfg.data._target_}>, model <{cfg.model._target_}>, seed {seed}")
+    # Before anything is built: every _target_ registered, every value of its declared type.
+    check_config(cfg, source="the composed train config")
     datamodule: L.LightningDataModule = instantiate(cfg.data)
     model: BEVLitModule = instantiate(cfg.model)
     # The resolved config plus the chosen group options, so eval can name the run's parts the same way.
@@ -68,6 +71,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
     # Always on: resuming must continue the data order and sampling exactly, whatever callbacks are chosen.
     callbacks.append(RNGStateCheckpoint())
+    # Always on: a killed or full-disk write never replaces a good checkpoint with a torn one.
+    callbacks.append(AtomicCheckpoints())
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     log_hyperparameters(cfg, model, loggers)
 

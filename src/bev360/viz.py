@@ -1,28 +1,54 @@
-"""Pictures a person checks at a glance: 3D boxes drawn into the upright fisheye frame, BEV targets and
-prediction overlays. Pure numpy + OpenCV; every function returns an RGB uint8 (H, W, 3) array.
+"""Pictures a person checks at a glance: a model's BEV prediction, a validation step, a dataset item.
+
+One renderer draws every picture (Matplotlib, Agg backend, one ``Figure`` per call, no pyplot state):
+``prediction_picture`` (predict), ``validation_picture`` (the training callback) and ``show_sample``
+(``python -m bev360.data show``) lay out titled panels on a fixed pixel grid and return an RGB uint8
+(H, W, 3) array whose size depends only on which picture it is, never on the input frame's size or the data,
+so the frames of a video stack into one mp4 (both sides are even, as H.264 wants).
+
+BEV panels
+----------
+* Axes in metres of the LiDAR frame, ``imshow`` with the grid's ``extent``: x forward **up**, y left **to
+  the left** (row 0 = the farthest cell ahead, column 0 = the farthest cell to the left,
+  docs/reference.md#bev-grid, ``BEVGrid.metric_to_pixel``); the horizontal axis therefore reads +y at the
+  left edge and −y at the right.
+* Dashed squares mark the evaluation crops (``BEVGrid.crop``; 100/50/20 m by default), each labelled with
+  its side; the ego vehicle is a white arrow-shaped marker at the origin pointing forward (a symbol, 6 % of
+  the panel side long, not to scale); a scale bar sits in the lower right; probability and heat maps have a
+  colour bar; a legend below the panels names every colour.
+* ``render_prediction``, ``render_validation`` and ``render_sample`` return a ``Picture``: the array and,
+  per BEV panel, the transform from metres to its pixels (``Picture.pixel_of``).
 
 Colours
 -------
 * Boxes in the fisheye frame, by class: Car green, Bus orange, Truck magenta, Pedestrian yellow, Cyclist
   cyan, any other class grey (``CLASS_COLOURS``); a box without a class is drawn in the Car colour.
 * ``bev_overlay``: true positives green, false positives red, false negatives blue, on a dark background
-  (``TP_COLOUR``, ``FP_COLOUR``, ``FN_COLOUR``, ``BEV_BACKGROUND``); the ego cell is marked white.
-* BEV orientation everywhere: row 0 = 49.75 m ahead, column 0 = 49.75 m to the left
-  (docs/reference.md#bev-grid), so "up" in a BEV picture is forward.
+  (``TP_COLOUR``, ``FP_COLOUR``, ``FN_COLOUR``, ``BEV_BACKGROUND``). Binary maps (ground truth, a
+  thresholded prediction, the segmentation target) are ``MASK_COLOUR`` on ``BEV_BACKGROUND``;
+  probabilities use the ``viridis`` colour map over [0, 1].
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.font_manager import FontProperties
+from matplotlib.image import AxesImage
+from matplotlib.patches import Patch, Polygon, Rectangle
+from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
 from bev360.geometry.camera import DualFisheyeCamera
-from bev360.geometry.grid import BEVGrid
+from bev360.geometry.grid import REFERENCE_RANGES_M, BEVGrid
 
 __all__ = [
     "CLASS_COLOURS",
@@ -30,13 +56,20 @@ __all__ = [
     "TP_COLOUR",
     "FP_COLOUR",
     "FN_COLOUR",
+    "MASK_COLOUR",
     "BEV_BACKGROUND",
+    "PROB_CMAP",
     "BOX_EDGES",
+    "Picture",
     "to_rgb8",
     "box_corners",
     "draw_boxes_fisheye",
     "bev_overlay",
-    "bev_panel",
+    "render_prediction",
+    "prediction_picture",
+    "render_validation",
+    "validation_picture",
+    "render_sample",
     "show_sample",
     "save_png",
 ]
@@ -52,7 +85,10 @@ OTHER_COLOUR = (170, 170, 170)
 TP_COLOUR = (40, 200, 70)
 FP_COLOUR = (230, 50, 40)
 FN_COLOUR = (50, 120, 255)
+MASK_COLOUR = (235, 235, 235)
 BEV_BACKGROUND = (22, 22, 26)
+#: Matplotlib colour map of probabilities and heat maps (0 → dark purple, 1 → yellow).
+PROB_CMAP = "viridis"
 
 #: The 12 edges of a box as pairs of ``box_corners`` indices (bottom ring, top ring, uprights).
 BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
@@ -143,14 +179,46 @@ def draw_boxes_fisheye(
     return img
 
 
+# ---------------------------------------------------------------------------------------------- inputs
+def _array(values: np.ndarray | torch.Tensor) -> np.ndarray:
+    return values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
+
+
 def _mask2d(mask: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
-    m = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
-    m = np.squeeze(m)
+    m = np.squeeze(_array(mask))
     if m.ndim != 2:
         raise ValueError(
             f"{name} must be one (H, W) mask (a leading 1 is allowed), got shape {np.shape(mask)}"
         )
     return m > 0.5 if m.dtype != np.bool_ else m
+
+
+def _frame(image: np.ndarray | torch.Tensor, where: str) -> np.ndarray:
+    """The input frame as RGB uint8 (H, W, 3); anything but an (H, W, 3) or (3, H, W) image is a ValueError."""
+    shape = tuple(image.shape) if isinstance(image, torch.Tensor) else np.shape(image)
+    if len(shape) != 3 or 3 not in (shape[0], shape[-1]):
+        raise ValueError(
+            f"{where}: image must be an RGB frame, (H, W, 3) uint8 or (3, H, W) float in [0, 1], "
+            f"got shape {shape}"
+        )
+    return to_rgb8(image)
+
+
+def _bev_map(values: np.ndarray | torch.Tensor, name: str, where: str, grid: BEVGrid) -> np.ndarray:
+    """One (R, C) map on ``grid`` as float32; another number of axes or another shape is a ValueError."""
+    arr = _array(values)
+    if arr.ndim != 2:
+        raise ValueError(f"{where}: {name} must be one (R, C) BEV map, got shape {arr.shape}")
+    if arr.shape != grid.shape:
+        raise ValueError(
+            f"{where}: {name} has shape {arr.shape} but the grid is {grid.rows}×{grid.cols} (R, C); pass the "
+            "grid the map lies on (a model's output grid: model.grid)"
+        )
+    return arr.astype(np.float32)
+
+
+def _sigmoid(logits: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * logits))  # no overflow for large |logits|
 
 
 def _mark_ego(img: np.ndarray, scale: int) -> None:
@@ -161,10 +229,13 @@ def _mark_ego(img: np.ndarray, scale: int) -> None:
     )
 
 
-def bev_overlay(pred_mask: np.ndarray | torch.Tensor, gt_mask: np.ndarray | torch.Tensor) -> np.ndarray:
+def bev_overlay(
+    pred_mask: np.ndarray | torch.Tensor, gt_mask: np.ndarray | torch.Tensor, mark_ego: bool = True
+) -> np.ndarray:
     """(H, W, 3) uint8 comparison of two BEV masks: TP green, FP red, FN blue, the rest dark.
 
-    Masks are boolean or 0/1 (threshold 0.5); pass ``logits > 0`` for a prediction.
+    Masks are boolean or 0/1 (threshold 0.5); pass ``logits > 0`` for a prediction. ``mark_ego`` paints the
+    2 × 4 cells at the centre white (the renderer draws its own ego marker and turns this off).
     """
     pred, gt = _mask2d(pred_mask, "pred_mask"), _mask2d(gt_mask, "gt_mask")
     if pred.shape != gt.shape:
@@ -174,80 +245,539 @@ def bev_overlay(pred_mask: np.ndarray | torch.Tensor, gt_mask: np.ndarray | torc
     img[pred & gt] = TP_COLOUR
     img[pred & ~gt] = FP_COLOUR
     img[~pred & gt] = FN_COLOUR
-    _mark_ego(img, 1)
+    if mark_ego:
+        _mark_ego(img, 1)
     return img
 
 
-def _colormap(values: np.ndarray, vmax: float, cmap: int) -> np.ndarray:
-    v = np.clip(values / max(vmax, 1e-9), 0.0, 1.0)
-    bgr = cv2.applyColorMap((v * 255).astype(np.uint8), cmap)
-    return bgr[..., ::-1]
+# ---------------------------------------------------------------------------------------------- the renderer
+# Fixed layout in pixels at _DPI (figure inches = pixels / _DPI), so the output size never depends on the data.
+_DPI = 100
+_PANEL = 280  # side of a BEV panel (the 200-cell reference grid at 1.4 px per cell)
+_YAXIS = 62  # left of a row's first BEV panel: tick labels and the axis label
+_YTICKS = 40  # left of a later BEV panel: tick labels only
+_CBAR_GAP, _CBAR_W, _CBAR_TAIL = 8, 11, 52  # colour bar: gap, bar, its tick labels and label
+_TOP = 34  # the figure title
+_TITLE = 22  # a panel title
+_XAXIS = 40  # below a BEV panel: tick labels and the axis label
+_LEGEND = 28
+_MARGIN = 12
+_GAP = 10  # between the frame of show_sample and the BEV row
+_FONT = 8.0
+_RANGE_COLOUR = "#c9c9c9"
+_BOX_EDGE = "0.35"
 
 
-def _footprint_px(boxes: np.ndarray, grid: BEVGrid, scale: int) -> list[np.ndarray]:
-    """Exact footprint polygons of boxes in (col, row) pixels of a BEV image scaled by ``scale``."""
-    polys = []
-    for corners in box_corners(boxes)[:, :4, :2]:
-        row, col = grid.metric_to_pixel(corners[:, 0], corners[:, 1])
-        polys.append(np.round(np.stack((col, row), axis=1) * scale * 16).astype(np.int32))
-    return polys
+def _rgb(colour: tuple[int, int, int]) -> tuple[float, float, float]:
+    return (colour[0] / 255.0, colour[1] / 255.0, colour[2] / 255.0)
 
 
-def _titled(tile: np.ndarray, title: str) -> np.ndarray:
-    band = np.zeros((26, tile.shape[1], 3), dtype=np.uint8)
-    cv2.putText(band, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (235, 235, 235), 1, cv2.LINE_AA)
-    return np.concatenate((band, tile), axis=0)
+@dataclass(frozen=True)
+class _Slot:
+    """One panel of a row: ``lead`` px of room on its left, the axes ``width`` px, a colour bar if labelled."""
+
+    key: str
+    lead: int
+    width: int
+    colorbar: str | None = None
+
+    @property
+    def span(self) -> int:
+        return self.lead + self.width + (_CBAR_GAP + _CBAR_W + _CBAR_TAIL if self.colorbar else 0)
 
 
-def bev_panel(
-    bev_seg: np.ndarray | torch.Tensor,
-    center: np.ndarray | torch.Tensor,
-    offset: np.ndarray | torch.Tensor,
-    boxes: np.ndarray | Sequence[Sequence[float]] | None = None,
-    grid: BEVGrid | None = None,
-    scale: int = 2,
-    gap: int = 8,
-) -> np.ndarray:
-    """Three titled BEV tiles side by side: segmentation (with exact box outlines), centre heatmap, |offset|.
+@dataclass
+class _Layout:
+    """A figure of fixed pixel size and the rectangles (x, y, w, h in px from the bottom left) of its axes."""
 
-    Tiles are the grid enlarged ``scale`` times with nearest neighbour; squares mark the 20 m and 50 m
-    evaluation crops; the ego cell is white.
+    fig: Figure
+    canvas: FigureCanvasAgg
+    rects: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
+    colorbars: dict[str, tuple[tuple[int, int, int, int], str]] = field(default_factory=dict)
+    titles: dict[str, str] = field(default_factory=dict)
+    legend: tuple[str, ...] = ()
+
+    def axes(self, key: str) -> Axes:
+        return _add_axes(self.fig, self.rects[key])
+
+    def colorbar(self, key: str, image: AxesImage) -> None:
+        """The colour bar of panel ``key``'s ``image``, beside it, labelled as its slot says."""
+        rect, label = self.colorbars[key]
+        cb = self.fig.colorbar(image, cax=_add_axes(self.fig, rect))
+        cb.set_label(label, fontsize=_FONT)
+        cb.ax.tick_params(labelsize=_FONT - 1, length=2, pad=1)
+
+
+def _even(px: int) -> int:
+    return px + px % 2
+
+
+def _add_axes(fig: Figure, rect: tuple[int, int, int, int]) -> Axes:
+    w, h = fig.bbox.width, fig.bbox.height
+    x, y, rw, rh = rect
+    return fig.add_axes((x / w, y / h, rw / w, rh / h))
+
+
+def _layout(slots: Sequence[_Slot], title: str | None, frame_height: int = 0) -> _Layout:
+    """A row of panels (legend below, titles above), under a full-width ``frame`` panel if ``frame_height`` > 0."""
+    width = _even(2 * _MARGIN + sum(s.span for s in slots))
+    row_y = _MARGIN + _LEGEND + _XAXIS
+    height = row_y + _PANEL + _TITLE + _TOP
+    if frame_height:
+        height += _GAP + frame_height + _TITLE
+    height = _even(height)
+    fig = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI, facecolor="white")
+    layout = _Layout(fig, FigureCanvasAgg(fig))  # the canvas attaches itself: Agg, never a pyplot window
+    x = _MARGIN
+    for s in slots:
+        layout.rects[s.key] = (x + s.lead, row_y, s.width, _PANEL)
+        if s.colorbar:
+            layout.colorbars[s.key] = ((x + s.lead + s.width + _CBAR_GAP, row_y, _CBAR_W, _PANEL), s.colorbar)
+        x += s.span
+    if frame_height:
+        layout.rects["frame"] = (_MARGIN, row_y + _PANEL + _TITLE + _GAP, width - 2 * _MARGIN, frame_height)
+    if title:
+        fig.suptitle(title, x=0.5, y=1.0 - 8 / height, va="top", fontsize=_FONT + 2, fontweight="bold")
+    return layout
+
+
+def _fit(frame: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The frame shrunk (INTER_AREA) to fit ``width`` × ``height`` px; a frame that fits is returned as is."""
+    h, w = frame.shape[:2]
+    s = min(width / w, height / h)
+    if s >= 1.0:
+        return frame
+    return cv2.resize(frame, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+
+
+def _frame_axes(layout: _Layout, key: str, frame: np.ndarray, title: str) -> Axes:
+    """A titled panel of a camera frame (no axes), the frame scaled to fit, aspect kept."""
+    ax = layout.axes(key)
+    _, _, w, h = layout.rects[key]
+    ax.imshow(_fit(frame, w, h), interpolation="nearest", aspect="equal")
+    ax.set_axis_off()  # a photo: no ticks (and none to lay out)
+    ax.set_title(title, fontsize=_FONT + 1, pad=4)
+    layout.titles[key] = title
+    return ax
+
+
+def _nice_length(target: float) -> float:
+    """The largest 1, 2 or 5 × 10^k not above ``target`` (a scale bar length)."""
+    base = 10.0 ** np.floor(np.log10(target))
+    return float(max(m * base for m in (1.0, 2.0, 5.0) if m * base <= target))
+
+
+def _check_ranges(grid: BEVGrid, ranges_m: Sequence[float], where: str) -> list[tuple[float, slice, slice]]:
+    out = []
+    for r in ranges_m:
+        try:
+            rows, cols = grid.crop(r)
+        except ValueError as err:
+            raise ValueError(
+                f"{where}: ranges_m={tuple(ranges_m)}: {err}; pass ranges that fit the grid"
+            ) from err
+        out.append((float(r), rows, cols))
+    return out
+
+
+def _bev_axes(
+    layout: _Layout,
+    key: str,
+    data: np.ndarray,
+    grid: BEVGrid,
+    ranges: Sequence[tuple[float, slice, slice]],
+    title: str,
+    ylabel: bool,
+    **imshow: Any,
+) -> tuple[Axes, AxesImage]:
+    """A BEV panel: ``data`` (R, C) or (R, C, 3) on ``grid`` in metres, range squares, ego marker, scale bar."""
+    ax = layout.axes(key)
+    ex, ey = grid.extent_m
+    ax.set_facecolor(_rgb(BEV_BACKGROUND))
+    # extent (left, right, bottom, top): +y (left) at the left edge, +x (forward) at the top; row 0 on top.
+    im = ax.imshow(
+        data, extent=(ey, -ey, -ex, ex), origin="upper", interpolation="nearest", aspect="equal", **imshow
+    )
+    ax.set_xlim(ey, -ey)
+    ax.set_ylim(-ex, ex)
+    ax.set_title(title, fontsize=_FONT + 1, pad=4)
+    layout.titles[key] = title
+    ax.set_xlabel("y: left (m)", fontsize=_FONT, labelpad=1)
+    if ylabel:
+        ax.set_ylabel("x: forward (m)", fontsize=_FONT, labelpad=1)
+    ax.tick_params(labelsize=_FONT - 1, length=2, pad=1)
+    for side, rows, cols in ranges:
+        x_top, y_left = grid.pixel_to_metric(rows.start, cols.start)
+        x_bottom, y_right = grid.pixel_to_metric(rows.stop, cols.stop)
+        ax.add_patch(
+            Rectangle(
+                (y_right, x_bottom),
+                y_left - y_right,
+                x_top - x_bottom,
+                fill=False,
+                edgecolor=_RANGE_COLOUR,
+                linestyle=(0, (4, 3)),
+                linewidth=0.9,
+            )
+        )
+        ax.annotate(
+            f"{side:g} m",
+            (y_left, x_top),
+            xytext=(2, -2),
+            textcoords="offset points",
+            ha="left",
+            va="top",
+            fontsize=_FONT - 1.5,
+            color=_RANGE_COLOUR,
+        )
+    # The ego vehicle: an arrow-shaped marker at the origin pointing forward, 6 % of the panel side long.
+    length = 0.12 * ex
+    half = 0.2 * length
+    ego = [
+        (half, -length / 2),
+        (-half, -length / 2),
+        (-half, length / 6),
+        (0.0, length / 2),
+        (half, length / 6),
+    ]
+    ax.add_patch(Polygon(ego, closed=True, facecolor="white", edgecolor="black", linewidth=0.6, zorder=4))
+    bar = _nice_length(0.4 * ey)
+    ax.add_artist(
+        AnchoredSizeBar(
+            ax.transData,
+            bar,
+            f"{bar:g} m",
+            "lower right",
+            pad=0.3,
+            borderpad=0.2,
+            sep=2,
+            frameon=False,
+            color="white",
+            size_vertical=0.02 * ex,
+            fontproperties=FontProperties(size=_FONT - 1),
+        )
+    )
+    return ax, im
+
+
+def _patch(colour: tuple[int, int, int], label: str) -> Patch:
+    return Patch(facecolor=_rgb(colour), edgecolor=_BOX_EDGE, linewidth=0.6, label=label)
+
+
+def _bev_handles(ranges: Sequence[tuple[float, slice, slice]]) -> list[Patch]:
+    """Legend entries every BEV picture shares: the ego marker and the range squares."""
+    handles = [Patch(facecolor="white", edgecolor="black", linewidth=0.6, label="ego vehicle (forward up)")]
+    if ranges:
+        sides = "/".join(f"{side:g}" for side, _, _ in ranges)
+        handles.append(
+            Patch(
+                facecolor="none",
+                edgecolor="0.55",
+                linestyle="--",
+                linewidth=1.0,
+                label=f"range squares {sides} m",
+            )
+        )
+    return handles
+
+
+def _legend(layout: _Layout, handles: Sequence[Patch]) -> None:
+    fig = layout.fig
+    layout.legend = tuple(str(h.get_label()) for h in handles)
+    fig.legend(
+        handles=list(handles),
+        loc="lower center",
+        bbox_to_anchor=(0.5, (_MARGIN - 4) / fig.bbox.height),
+        ncol=len(handles),
+        frameon=False,
+        fontsize=_FONT,
+        handlelength=1.6,
+        columnspacing=1.6,
+        borderaxespad=0.0,
+    )
+
+
+@dataclass(frozen=True)
+class Picture:
+    """A rendered picture: the RGB uint8 (H, W, 3) ``image`` and where its BEV panels lie in it.
+
+    ``panels`` maps each BEV panel's name to the 3 × 3 affine that takes LiDAR-frame metres ``(y, x, 1)``
+    to image pixels ``(col, row, 1)`` (continuous: pixel i covers [i, i + 1)), read from the axes'
+    ``transData`` after drawing. ``titles`` holds every panel's title by name (the BEV panels and the
+    ``"input"`` or ``"frame"`` panel), ``legend`` the labels of the legend below the panels, in order.
     """
+
+    image: np.ndarray
+    panels: Mapping[str, np.ndarray]
+    titles: Mapping[str, str]
+    legend: tuple[str, ...]
+
+    def pixel_of(self, panel: str, x_m: Any, y_m: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(row, col) in ``image`` of the point ``x_m`` metres forward, ``y_m`` metres left, in ``panel``."""
+        if panel not in self.panels:
+            raise KeyError(f"no BEV panel {panel!r} in this picture; it has {sorted(self.panels)}")
+        m = self.panels[panel]
+        x, y = np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64)
+        return m[1, 0] * y + m[1, 1] * x + m[1, 2], m[0, 0] * y + m[0, 1] * x + m[0, 2]
+
+
+def _finish(layout: _Layout, bev: Mapping[str, Axes]) -> Picture:
+    """Draw the figure once with Agg; its RGB pixels and the metres → pixel transform of each BEV panel."""
+    layout.canvas.draw()
+    image = np.ascontiguousarray(np.asarray(layout.canvas.buffer_rgba())[..., :3])
+    # Display coordinates grow upwards from the bottom left; array rows grow downwards from the top.
+    flip = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, image.shape[0]], [0.0, 0.0, 1.0]])
+    panels = {key: flip @ ax.transData.get_affine().get_matrix() for key, ax in bev.items()}
+    return Picture(image=image, panels=panels, titles=dict(layout.titles), legend=layout.legend)
+
+
+# ---------------------------------------------------------------------------------------------- the pictures
+def render_prediction(
+    image: np.ndarray | torch.Tensor,
+    prob: np.ndarray | torch.Tensor,
+    grid: BEVGrid,
+    threshold: float = 0.5,
+    title: str | None = None,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+    input_size: tuple[int, int] | None = None,
+) -> Picture:
+    """``prediction_picture`` with the panel transforms: BEV panels ``"prob"`` and ``"mask"``."""
+    where = "prediction_picture"
+    frame = _frame(image, where)
+    p = _bev_map(prob, "prob", where, grid)
+    if not 0.0 <= float(threshold) <= 1.0:
+        raise ValueError(f"{where}: threshold must be a probability in [0, 1], got {threshold}")
+    ranges = _check_ranges(grid, ranges_m, where)
+    layout = _layout(
+        [
+            _Slot("input", 0, 2 * _PANEL),
+            _Slot("prob", _YAXIS, _PANEL, colorbar="P(vehicle)"),
+            _Slot("mask", _YTICKS, _PANEL),
+        ],
+        title,
+    )
+    w, h = input_size if input_size is not None else (frame.shape[1], frame.shape[0])
+    _frame_axes(layout, "input", frame, f"input ({w}×{h} px)")
+    ax_prob, im = _bev_axes(
+        layout, "prob", p, grid, ranges, "P(vehicle)", True, cmap=PROB_CMAP, vmin=0.0, vmax=1.0
+    )
+    layout.colorbar("prob", im)
+    mask = p > threshold
+    rgb = np.empty(p.shape + (3,), dtype=np.uint8)
+    rgb[:] = BEV_BACKGROUND
+    rgb[mask] = MASK_COLOUR
+    ax_mask, _ = _bev_axes(
+        layout, "mask", rgb, grid, ranges, f"vehicle: P > {threshold:g} ({int(mask.sum())} cells)", False
+    )
+    _legend(layout, [_patch(MASK_COLOUR, f"vehicle (P > {threshold:g})"), *_bev_handles(ranges)])
+    return _finish(layout, {"prob": ax_prob, "mask": ax_mask})
+
+
+def prediction_picture(
+    image: np.ndarray | torch.Tensor,
+    prob: np.ndarray | torch.Tensor,
+    grid: BEVGrid,
+    threshold: float = 0.5,
+    title: str | None = None,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+    input_size: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """RGB uint8 (416, 1318, 3) picture of one prediction: ``input | P(vehicle) | vehicle > threshold``.
+
+    ``image``: the input frame as the user gave it, RGB uint8 (H, W, 3) of any size or a (3, H, W) float
+    tensor in [0, 1]; it is shrunk to its 560 × 280 px panel, aspect kept. ``input_size`` (W, H): the size the
+    panel title gives, when ``image`` is already a reduced copy of the frame (default: ``image``'s own). ``prob``: the (R, C) vehicle
+    probability on ``grid``. A cell is a vehicle when ``prob > threshold``. The size is the same for every
+    input, so the pictures of a video's frames stack into one mp4. Raises ValueError naming the argument and
+    its shape for an image that is not HWC/CHW RGB, a ``prob`` that is not 2-D or not ``grid.shape``, a
+    threshold outside [0, 1] and ``ranges_m`` that do not fit the grid.
+    """
+    return render_prediction(image, prob, grid, threshold, title, ranges_m, input_size).image
+
+
+def render_validation(
+    image: np.ndarray | torch.Tensor,
+    target: np.ndarray | torch.Tensor,
+    logits: np.ndarray | torch.Tensor,
+    grid: BEVGrid,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+    title: str | None = None,
+) -> Picture:
+    """``validation_picture`` with the panel transforms: BEV panels ``"truth"``, ``"prob"``, ``"overlay"``."""
+    where = "validation_picture"
+    frame = _frame(image, where)
+    gt = _bev_map(target, "target", where, grid) > 0.5
+    lg = _bev_map(logits, "logits", where, grid)
+    ranges = _check_ranges(grid, ranges_m, where)
+    layout = _layout(
+        [
+            _Slot("input", 0, 2 * _PANEL),
+            _Slot("truth", _YAXIS, _PANEL),
+            _Slot("prob", _YTICKS, _PANEL, colorbar="P(vehicle)"),
+            _Slot("overlay", _YTICKS, _PANEL),
+        ],
+        title,
+    )
+    _frame_axes(layout, "input", frame, f"input ({frame.shape[1]}×{frame.shape[0]} px)")
+    truth = np.empty(gt.shape + (3,), dtype=np.uint8)
+    truth[:] = BEV_BACKGROUND
+    truth[gt] = MASK_COLOUR
+    ax_truth, _ = _bev_axes(
+        layout, "truth", truth, grid, ranges, f"ground truth ({int(gt.sum())} cells)", True
+    )
+    ax_prob, im = _bev_axes(
+        layout, "prob", _sigmoid(lg), grid, ranges, "P(vehicle)", False, cmap=PROB_CMAP, vmin=0.0, vmax=1.0
+    )
+    layout.colorbar("prob", im)
+    pred = lg > 0
+    union = int((pred | gt).sum())
+    iou = f"IoU {int((pred & gt).sum()) / union:.2f}" if union else "nothing predicted or labelled"
+    ax_overlay, _ = _bev_axes(
+        layout,
+        "overlay",
+        bev_overlay(pred, gt, mark_ego=False),
+        grid,
+        ranges,
+        f"logit > 0 vs truth: {iou}",
+        False,
+    )
+    handles = [
+        _patch(TP_COLOUR, "true positive"),
+        _patch(FP_COLOUR, "false positive"),
+        _patch(FN_COLOUR, "false negative"),
+        _patch(MASK_COLOUR, "ground truth"),
+        *_bev_handles(ranges),
+    ]
+    _legend(layout, handles)
+    return _finish(layout, {"truth": ax_truth, "prob": ax_prob, "overlay": ax_overlay})
+
+
+def validation_picture(
+    image: np.ndarray | torch.Tensor,
+    target: np.ndarray | torch.Tensor,
+    logits: np.ndarray | torch.Tensor,
+    grid: BEVGrid,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+    title: str | None = None,
+) -> np.ndarray:
+    """RGB uint8 (416, 1638, 3) picture of one validation sample: ``input | ground truth | P(vehicle) | TP/FP/FN``.
+
+    ``image`` as in ``prediction_picture``; ``target`` the (R, C) vehicle mask (> 0.5) and ``logits`` the
+    (R, C) logits on ``grid``. A cell is predicted when its logit is > 0, as RangeIoU counts it; the last
+    panel is ``bev_overlay`` (TP green, FP red, FN blue) and its title gives this map's IoU. Raises ValueError
+    naming the argument and its shape for a bad image, a map that is not 2-D or not ``grid.shape``, and
+    ``ranges_m`` that do not fit the grid.
+    """
+    return render_validation(image, target, logits, grid, ranges_m, title).image
+
+
+def _channel0(values: np.ndarray | torch.Tensor) -> np.ndarray:
+    arr = _array(values)
+    return arr[0] if arr.ndim == 3 else arr
+
+
+def render_sample(
+    item: Mapping[str, Any],
+    labels: Sequence[Any] | None = None,
+    camera: DualFisheyeCamera | None = None,
+    grid: BEVGrid | None = None,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
+) -> Picture:
+    """``show_sample`` with the panel transforms: BEV panels ``"seg"``, ``"center"``, ``"offset"``."""
+    where = "show_sample"
+    frame = _frame(item["image"], where)
+    h = frame.shape[0]
+    if labels is not None:
+        boxes = np.array([np.asarray(o.box, dtype=np.float64) for o in labels]).reshape(-1, 7)
+        classes: list[str] | None = [o.cls for o in labels]
+    else:
+        boxes = _array(item.get("boxes", np.zeros((0, 7)))).astype(np.float64).reshape(-1, 7)
+        classes = None
     grid = grid or BEVGrid()
-    seg = _mask2d(bev_seg if np.ndim(bev_seg) == 2 else np.asarray(bev_seg)[0], "bev_seg")
-    cen = np.squeeze(np.asarray(center.detach().cpu() if isinstance(center, torch.Tensor) else center))
-    off = np.asarray(offset.detach().cpu() if isinstance(offset, torch.Tensor) else offset)
-    if cen.shape != seg.shape or off.shape != (2,) + seg.shape:
+    seg = _bev_map(_channel0(item["bev_seg"]), "bev_seg", where, grid) > 0.5
+    center = _bev_map(_channel0(item["center"]), "center", where, grid)
+    offset = _array(item["offset"]).astype(np.float32)
+    if offset.shape != (2, *grid.shape):
         raise ValueError(
-            f"bev_panel: shapes disagree: bev_seg {seg.shape}, center {cen.shape}, offset {off.shape}"
+            f"{where}: offset has shape {offset.shape}, expected (2, {grid.rows}, {grid.cols}) on the "
+            f"{grid.rows}×{grid.cols} grid"
+        )
+    ranges = _check_ranges(grid, ranges_m, where)
+    slots = [
+        _Slot("seg", _YAXIS, _PANEL),
+        _Slot("center", _YTICKS, _PANEL, colorbar="heat"),
+        _Slot("offset", _YTICKS, _PANEL, colorbar="cells"),
+    ]
+    frame_width = sum(s.span for s in slots)
+    title = f"frame {item['stem']}" if "stem" in item else None
+    layout = _layout(slots, title, frame_height=frame_width // 2)
+
+    drawn = draw_boxes_fisheye(frame, boxes, camera, classes, thickness=max(1, round(h / 320)))
+    ax_frame = _frame_axes(
+        layout, "frame", drawn, f"upright frame ({frame.shape[1]}×{h} px) with {len(boxes)} 3D boxes"
+    )
+    names = ["vehicle box"] if classes is None else sorted(set(classes))
+    if len(boxes):
+        ax_frame.legend(
+            handles=[_patch(CLASS_COLOURS["Car"] if classes is None else _colour(n), n) for n in names],
+            loc="upper right",
+            fontsize=_FONT - 1,
+            framealpha=0.7,
+            ncol=min(len(names), 5),
         )
 
-    def up(a: np.ndarray) -> np.ndarray:
-        return np.repeat(np.repeat(a, scale, axis=0), scale, axis=1)
-
-    seg_img = np.empty(seg.shape + (3,), dtype=np.uint8)
-    seg_img[:] = BEV_BACKGROUND
-    seg_img[seg] = (235, 235, 235)
-    seg_img = np.ascontiguousarray(up(seg_img))
-    for range_m in (20, 50):
-        rows, cols = grid.crop(range_m)
-        cv2.rectangle(seg_img, (cols.start * scale, rows.start * scale), (cols.stop * scale - 1, rows.stop * scale - 1),
-                      (90, 90, 100), 1)  # fmt: skip
-    if boxes is not None and len(np.asarray(boxes).reshape(-1, 7)):
-        polys = _footprint_px(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), grid, scale)
-        cv2.polylines(seg_img, polys, True, CLASS_COLOURS["Car"], 1, cv2.LINE_AA, 4)
-    _mark_ego(seg_img, scale)
-
-    cen_img = np.ascontiguousarray(up(_colormap(cen, 1.0, cv2.COLORMAP_INFERNO)))
-    mag = np.hypot(off[0], off[1])
-    off_img = np.ascontiguousarray(up(_colormap(mag, max(float(mag.max()), 1.0), cv2.COLORMAP_VIRIDIS)))
-    tiles = [
-        _titled(seg_img, f"bev_seg ({int(seg.sum())} cells)"),
-        _titled(cen_img, f"center (max {float(cen.max()):.2f})"),
-        _titled(off_img, f"|offset| px (max {float(mag.max()):.1f})"),
+    rgb = np.empty(seg.shape + (3,), dtype=np.uint8)
+    rgb[:] = BEV_BACKGROUND
+    rgb[seg] = MASK_COLOUR
+    ax_seg, _ = _bev_axes(layout, "seg", rgb, grid, ranges, f"bev_seg ({int(seg.sum())} vehicle cells)", True)
+    vehicle = item.get("boxes")
+    footprints = np.zeros((0, 7)) if vehicle is None else _array(vehicle).astype(np.float64).reshape(-1, 7)
+    for corners in box_corners(footprints)[:, :4, :2]:
+        ax_seg.add_patch(
+            Polygon(
+                corners[:, ::-1], closed=True, fill=False, edgecolor=_rgb(CLASS_COLOURS["Car"]), linewidth=0.9
+            )
+        )
+    ax_center, im = _bev_axes(
+        layout,
+        "center",
+        center,
+        grid,
+        ranges,
+        f"centre heatmap (max {float(center.max()):.2f})",
+        False,
+        cmap=PROB_CMAP,
+        vmin=0.0,
+        vmax=1.0,
+    )
+    layout.colorbar("center", im)
+    magnitude = np.hypot(offset[0], offset[1])
+    top = max(float(magnitude.max()), 1.0)
+    ax_offset, im = _bev_axes(
+        layout,
+        "offset",
+        magnitude,
+        grid,
+        ranges,
+        f"|offset| to the centre (max {float(magnitude.max()):.1f})",
+        False,
+        cmap=PROB_CMAP,
+        vmin=0.0,
+        vmax=top,
+    )
+    layout.colorbar("offset", im)
+    handles = [
+        _patch(MASK_COLOUR, "vehicle target (bev_seg)"),
+        Patch(
+            facecolor="none",
+            edgecolor=_rgb(CLASS_COLOURS["Car"]),
+            linewidth=1.0,
+            label="vehicle box footprint",
+        ),
+        *_bev_handles(ranges),
     ]
-    spacer = np.zeros((tiles[0].shape[0], gap, 3), dtype=np.uint8)
-    return np.concatenate([tiles[0], spacer, tiles[1], spacer, tiles[2]], axis=1)
+    _legend(layout, handles)
+    return _finish(layout, {"seg": ax_seg, "center": ax_center, "offset": ax_offset})
 
 
 def show_sample(
@@ -255,44 +785,17 @@ def show_sample(
     labels: Sequence[Any] | None = None,
     camera: DualFisheyeCamera | None = None,
     grid: BEVGrid | None = None,
+    ranges_m: Sequence[float] = REFERENCE_RANGES_M,
 ) -> np.ndarray:
-    """One dataset item as a picture: the upright frame with its 3D boxes above the BEV target panel.
+    """One dataset item as an RGB uint8 (1010, 1148, 3) picture: the frame with its 3D boxes above its targets.
 
-    ``labels``: optional label objects (``.cls``, ``.box``) to draw by class, e.g. every object of the
-    label file; without them the item's vehicle ``boxes`` are drawn. The picture is as wide as the frame.
+    The upright frame (``item["image"]``) has its boxes drawn by ``draw_boxes_fisheye`` through ``camera``:
+    ``labels`` (objects with ``.cls`` and ``.box``, e.g. every object of the label file) by class, or else
+    the item's vehicle ``boxes``. Below it three BEV panels on ``grid`` (default ``BEVGrid()``; pass the
+    dataset's ``grid``): the segmentation target with the vehicle box footprints, the centre heatmap and
+    |offset| (cells to the object's centre). Shape mismatches with ``grid`` are a ValueError naming the key.
     """
-    frame = to_rgb8(item["image"])
-    h, w = frame.shape[:2]
-    if labels is not None:
-        boxes = np.array([np.asarray(o.box, dtype=np.float64) for o in labels]).reshape(-1, 7)
-        classes = [o.cls for o in labels]
-    else:
-        raw = item.get("boxes", np.zeros((0, 7)))
-        boxes = np.asarray(raw.detach().cpu() if isinstance(raw, torch.Tensor) else raw).reshape(-1, 7)
-        classes = None
-    top = draw_boxes_fisheye(frame, boxes, camera, classes, thickness=max(1, round(h / 320)))
-    if "stem" in item:
-        cv2.putText(
-            top, str(item["stem"]), (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA
-        )
-    vehicle = item.get("boxes")
-    vehicle = (
-        None
-        if vehicle is None
-        else np.asarray(vehicle.detach().cpu() if isinstance(vehicle, torch.Tensor) else vehicle)
-    )
-    grid = grid or BEVGrid()
-    scale = 2
-    while scale > 1 and 3 * grid.cols * scale + 16 > w:
-        scale -= 1
-    panel = bev_panel(item["bev_seg"], item["center"], item["offset"], vehicle, grid, scale=scale)
-    if panel.shape[1] > w:  # a very small frame: shrink the panel to the frame width
-        # cv2's default (bilinear) interpolation: a third positional argument would be cv2.resize's `dst`.
-        panel = cv2.resize(panel, (w, max(1, round(panel.shape[0] * w / panel.shape[1]))))
-    pad_total = w - panel.shape[1]
-    pad = np.zeros((panel.shape[0], pad_total, 3), dtype=np.uint8)
-    panel = np.concatenate((pad[:, : pad_total // 2], panel, pad[:, pad_total // 2 :]), axis=1)
-    return np.concatenate((top, np.zeros((6, w, 3), np.uint8), panel), axis=0)
+    return render_sample(item, labels, camera, grid, ranges_m).image
 
 
 def save_png(path: str | Path, img: np.ndarray) -> Path:

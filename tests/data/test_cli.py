@@ -7,20 +7,33 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from bev360.data import layout
 from bev360.data import synthetic as S
 from bev360.data.__main__ import main
+from bev360.data.dataset import Dur360BEVDataset
+from bev360.viz import render_sample
 
 
-def test_show_writes_frame_above_bev_panel(tmp_path: Path, capsys):
+def test_show_writes_frame_above_labelled_bev_panels(tmp_path: Path, capsys):
     root = S.generate(tmp_path / "full", 2, seed=0, progress=False)
     out = tmp_path / "pics" / "show.png"
     assert main(["show", str(root), "--index", "1", "--out", str(out)]) == 0
-    img = cv2.imread(str(out))
-    # 640-px frame, 6-px gap, 26-px titles above 400-px (2× 200-cell) BEV tiles; as wide as the frame.
-    assert img.shape == (640 + 6 + 26 + 400, 1280, 3)
-    assert "0000000001" in capsys.readouterr().out
+    img = cv2.imread(str(out))[..., ::-1]
+    # bev360.viz.show_sample's fixed size: the frame above three titled BEV panels, a legend below.
+    assert img.shape == (1010, 1148, 3)
+    printed = capsys.readouterr().out
+    assert "0000000001" in printed and "1148×1010 px" in printed
+    # The same picture as the renderer draws for that item on the dataset's grid, labels by class.
+    dataset = Dur360BEVDataset(root, split="all")
+    item = dataset[1]
+    labels = layout.read_labels(dataset.layout.label_path(item["stem"]))
+    pic = render_sample(item, labels=labels, grid=dataset.grid)
+    np.testing.assert_array_equal(img, pic.image)
+    assert pic.titles["frame"].endswith(f"with {len(labels)} 3D boxes")
+    assert set(pic.titles) == {"frame", "seg", "center", "offset"}
+    assert "range squares 100/50/20 m" in pic.legend
     assert main(["show", str(root), "--index", "7", "--out", str(out)]) == 1
     assert "out of range" in capsys.readouterr().err
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from bev360.data import Dur360BEVDataset, collate_bev, layout, raw_to_upright
-from bev360.data.errors import DatasetFormatError, DatasetLayoutError
+from bev360.data.errors import DatasetFormatError, DatasetLayoutError, FrameLoadError
 from bev360.data.targets import class_boxes, rasterize_labels
 from helpers.data import frame_image, frame_objects, write_dataset
 
@@ -97,7 +97,7 @@ def test_cache_serves_identical_items_from_memory_after_the_first_load(root):
         # a consumer scribbling on its image does not reach the cache
         again["image"].zero_()
         assert cached[i]["image"].max() > 0
-    with pytest.raises(DatasetFormatError, match="label file is missing"):
+    with pytest.raises(FrameLoadError, match="label file is missing"):
         plain[0]  # without the cache, the missing files are read (and named)
 
 
@@ -126,12 +126,14 @@ def test_lidar_and_oxts_when_asked(tmp_path):
 def test_corrupt_png_and_bad_label_name_the_file(root):
     lay = layout.Layout(root)
     lay.image_path(layout.stem(5)).write_bytes(b"garbage")
-    lay.label_path(layout.stem(6)).write_text("Car 1 2 3\n")
     ds = Dur360BEVDataset(root, split="all")
-    with pytest.raises(DatasetFormatError, match=r"0000000005\.png"):
+    with pytest.raises(FrameLoadError, match=r"0000000005\.png") as info:
         ds[5]
+    assert isinstance(info.value.__cause__, DatasetFormatError)
+    lay.label_path(layout.stem(6)).write_text("Car 1 2 3\n")
+    # a bad label line is found when the dataset is built, before any frame is loaded
     with pytest.raises(DatasetFormatError, match=r"0000000006\.txt, line 1"):
-        ds[6]
+        Dur360BEVDataset(root, split="all")
 
 
 def test_construction_fails_with_clear_layout_errors(tmp_path):
@@ -169,3 +171,53 @@ def test_collate_variable_box_counts(root):
     assert batch["oxts"].shape == (3, 6)
     with pytest.raises(ValueError, match="keys"):
         collate_bev([ds[0], {"image": ds[0]["image"]}])
+
+
+# ---------------------------------------------------------------------------------------------- a failed frame
+def test_corrupt_png_error_names_stem_split_and_file(root):
+    victim = layout.Layout(root).image_path(layout.stem(4))
+    victim.write_bytes(victim.read_bytes()[:40])  # truncated PNG
+    val = Dur360BEVDataset(root, split="val")  # frames 3, 4
+    assert val[0]["stem"] == layout.stem(3)
+    with pytest.raises(FrameLoadError) as info:
+        val[1]
+    err = info.value
+    assert (err.stem, err.split, err.path, err.index) == (layout.stem(4), "val", victim, 4)
+    text = str(err)
+    assert f"frame {layout.stem(4)} of the 'val' split" in text and str(victim) in text and "corrupt" in text
+    assert isinstance(err.__cause__, DatasetFormatError) and err.__cause__.path == victim
+
+
+def test_label_broken_after_construction_names_the_frame(root):
+    train = Dur360BEVDataset(root, split="train")  # frames 0, 1, 2, 5, 6
+    victim = layout.Layout(root).label_path(layout.stem(5))
+    victim.write_bytes(b"Car 1.5 1.8 4.5 10 -5 -0.4 0.25\n\xff\xfe 1 2\n")
+    with pytest.raises(FrameLoadError, match=rf"frame 0000000005 of the 'train' split .*{victim}") as info:
+        train[3]
+    assert info.value.__cause__.line == 2  # the reader's own error, chained
+
+
+def test_any_failure_while_building_a_frame_names_it(root, monkeypatch):
+    import bev360.data.dataset as dataset_module
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("rasteriser exploded")
+
+    ds = Dur360BEVDataset(root, split="all", cache=True)
+    monkeypatch.setattr(dataset_module, "rasterize_labels", broken)
+    with pytest.raises(
+        FrameLoadError, match=r"frame 0000000002 of the 'all' split .*RuntimeError: rasteriser"
+    ):
+        ds[2]
+    monkeypatch.undo()
+    assert ds[2]["bev_seg"].sum() > 0  # the failure was not cached: the frame loads once the fault is gone
+
+
+def test_failed_frame_is_named_across_a_loader_worker(root):
+    layout.Layout(root).image_path(layout.stem(1)).write_bytes(b"garbage")
+    loader = torch.utils.data.DataLoader(
+        Dur360BEVDataset(root, split="all"), batch_size=1, num_workers=1, collate_fn=collate_bev
+    )
+    with pytest.raises(FrameLoadError, match=r"frame 0000000001 of the 'all' split .*0000000001\.png"):
+        for _ in loader:
+            pass

@@ -107,7 +107,9 @@ def test_labels_kitti_size_order(tmp_path):
 
 def test_labels_round_trip_exact(tmp_path):
     rng = np.random.default_rng(0)
-    objs = [layout.LabelObject(c, rng.normal(size=7)) for c in ("Car", "Truck", "Cyclist")]
+    # full-precision floats within the label limits: centre and yaw signed, sizes positive
+    boxes = [np.r_[rng.normal(size=3), rng.uniform(0.1, 5.0, 3), rng.normal()] for _ in range(3)]
+    objs = [layout.LabelObject(c, b) for c, b in zip(("Car", "Truck", "Cyclist"), boxes)]
     layout.write_labels(tmp_path / "l.txt", objs)
     assert layout.read_labels(tmp_path / "l.txt") == objs
     layout.write_labels(tmp_path / "empty.txt", [])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 from pathlib import Path
 
 import cv2
@@ -191,19 +192,18 @@ def full_res_set(tmp_path_factory) -> Path:
     return S.generate(tmp_path_factory.mktemp("synth") / "set", 6, seed=0, progress=False)
 
 
-# ------------------------------------------------------------------------------------------ pinned bytes
-# sha256 of every file two sets are made of, taken from the generator before it became a package, so that a
-# refactor cannot change a single byte of the data the seed promises. Nothing is excluded: timestamps.txt
-# count from a fixed start (not the write time), md5sums.txt lists paths relative to the root, and no other
-# file holds a date, a host or an absolute path. PNG, pickle and float bytes come from this environment's
-# OpenCV/zlib, Python and NumPy; a deliberate change of the renderer or a library upgrade that moves them
-# updates these constants in the same commit.
+# ------------------------------------------------------------------------------------------ pinned output
+# What two sets are made of, taken from the generator before it became a package, so that a refactor cannot change
+# the data the seed promises. Files from integer and text work (labels, oxts, timestamps, the split pickle, the
+# sensor metadata) are pinned byte for byte: they come from NumPy's seeded generator and Python's float formatting,
+# which agree on every machine. The rendered frames and LiDAR sweeps come from floating-point ray casting and
+# shading, whose last bits depend on the CPU's vector instructions (AVX-512 on one machine, AVX2 on another): their
+# decoded values are pinned instead (tests/data/pinned_synthetic.json, :func:`content_summary`), to a tolerance far
+# below any change a refactor of the renderer makes, and md5sums.txt is checked against the files it lists. A
+# deliberate change of the renderer updates the pins in the same commit: `python tests/data/test_synthetic.py
+# --repin` rewrites the JSON.
 #: seed 11, 4 frames at 64 × 128 with LiDAR.
 SMALL_LIDAR_SHA256 = {
-    "image/data/0000000000.png": "a5195be619de0a8a1c7feb6d4e2d8692720cea2c7d61819842cd3f8f18712e5c",
-    "image/data/0000000001.png": "6eccf11e5e3c27c7d4f1767b6062a96b926dd9531dd9d9e034cefe4e3a7f72fb",
-    "image/data/0000000002.png": "f829e4d733db55311c7d9207aaa96d2e3367546e7d1a6464b574539f0fff18ef",
-    "image/data/0000000003.png": "bd0e02934596d92324b740bbc5bfed9c0b911f929cf935f764b67b8295dc58a5",
     "image/timestamps.txt": "22aecbfd4bd445aa2c56130e3b001163b1baa53f1139408798420a45687816e3",
     "labels/data/0000000000.txt": "6586876529b897939789e401743adc574e2d661ed3cb6d70bb21292ef4b5604a",
     "labels/data/0000000001.txt": "dd0f814be4cb4973ec0f95a432140ce0c6c960d07fa2be328361fe4688f93ca7",
@@ -211,13 +211,8 @@ SMALL_LIDAR_SHA256 = {
     "labels/data/0000000003.txt": "27c59264733b6730b8006c99eb088c1c7e07f42b5786a3baa4570957e220267a",
     "labels/dataformat.txt": "3cdc625412ed174340dd90f7aa4142d7eace2ab93c2cff583231e50e5255e87e",
     "labels/timestamps.txt": "88827e2d146a8c08322b2d0b83cf3b31688d5f2776b104528218b7983ff0407c",
-    "md5sums.txt": "31daec1e0e9f1475195a1d0b0b67a8c8c749178b3f4f497dbb6e622e82eab24f",
     "metadata/dataset_indices.pkl": "3bbaccdfc6b637b176d959a29a70cbbdbc264186a8e2561c3579e63bd8da3a92",
     "metadata/os1.json": "2542532dec43137752a7cbbc6078f6facf6927ca5321210b0ea619ada9aaa31a",
-    "ouster_points/data/0000000000.bin": "390d667383fe0924146ccf3a8e3386c16b7463b4ec399fe3071bf719a0a3c879",
-    "ouster_points/data/0000000001.bin": "6d7f02212d162a54f1892063e8c0a3c0393973cf2ffc1ebf9048dbbba8d0fa64",
-    "ouster_points/data/0000000002.bin": "1e05e759d4a3ea08a4ab9238f110aad5af41fae96e372c3be140e33306a5a1af",
-    "ouster_points/data/0000000003.bin": "c272e0bc6af0c5a0ccafbcf534c8c89454193069d3684d459dc64c7971f9ff94",
     "ouster_points/dataformat.txt": "fd22a28bd0ef4da2889c69e7a09b7e1d8d9d71a6f84ff2772bcbe716682793d7",
     "ouster_points/timestamps.txt": "88827e2d146a8c08322b2d0b83cf3b31688d5f2776b104528218b7983ff0407c",
     "oxts/data/0000000000.txt": "61b035c372a0fb8d5c8fb05df4184a4b9c0f8e4713d78aa6af9ba543c2426c9a",
@@ -229,12 +224,6 @@ SMALL_LIDAR_SHA256 = {
 }
 #: seed 0, 6 frames at the reference 640 × 1280, camera only (the ``full_res_set`` fixture).
 FULL_SIZE_SHA256 = {
-    "image/data/0000000000.png": "32581475058a208fa1cb4e987aa70f606eaecbec5e45483b2f4e4fce317b7c65",
-    "image/data/0000000001.png": "15822d8bbab300db9a5e6a1dfea20f10bd50a1c5f1ea497edad36e8d635c3083",
-    "image/data/0000000002.png": "f54548df8e2abe17a1da991a7fe6d1a7e072e47b6e7d86c825b81bc500f9aad4",
-    "image/data/0000000003.png": "dcb11602cb7452fcf05fee79703833aa3a506c8af1282307da1655423f6a6d4e",
-    "image/data/0000000004.png": "c577185ede5bc8ee818aafd298dd6ed408b0233a2438a70bc3d70d18465ad910",
-    "image/data/0000000005.png": "6a9118e677ecd00f090a976220c1b64947a168fd1fbb6be889b918680521f36b",
     "image/timestamps.txt": "00389c16031d810eec288097828331419fc26ac8785831264135db9ab2758dcd",
     "labels/data/0000000000.txt": "258d7a7bf19bebb9f9b91986886c440007631a1b4de42d828aaa0096f598f63d",
     "labels/data/0000000001.txt": "6cf219a0bffc7a9ae25e23499eb519f68163d6d707778d11a494277219bf63d4",
@@ -244,7 +233,6 @@ FULL_SIZE_SHA256 = {
     "labels/data/0000000005.txt": "787b9a5d018d16619b18adaade3339422990d8cca2abd43e84a0b32768f2f0b1",
     "labels/dataformat.txt": "3cdc625412ed174340dd90f7aa4142d7eace2ab93c2cff583231e50e5255e87e",
     "labels/timestamps.txt": "49f90428c8e5e12ac0c045abf6de7095eb58420440036e954345e490659c9e88",
-    "md5sums.txt": "67c84a45dd8ee47f684a9c3dac24396b66ffb9bdff5f281511f79cf9a144c49a",
     "metadata/dataset_indices.pkl": "7c6d53ea0f7076636a1e21c5ce7f9ee2149abe1ac0b7ab502324f774a80d286d",
     "metadata/os1.json": "2542532dec43137752a7cbbc6078f6facf6927ca5321210b0ea619ada9aaa31a",
     "oxts/data/0000000000.txt": "852d0d50cbab6c41dca2bb18841d04eb376a45dde4224295256afbd0900ed381",
@@ -258,21 +246,78 @@ FULL_SIZE_SHA256 = {
 }
 
 
+PINNED_JSON = Path(__file__).with_name("pinned_synthetic.json")
+#: Prefixes of the files whose decoded values, not bytes, are pinned.
+FLOAT_DERIVED = ("image/data/", "ouster_points/data/")
+#: Largest change of an image block mean (8-bit levels) and of a LiDAR column statistic (relative) the pins allow.
+BLOCK_MEAN_TOL = 0.5
+LIDAR_RTOL = 1e-3
+
+
+def content_summary(root: Path) -> dict[str, list[float]]:
+    """Decoded values of the float-derived files: per image the means of an 8 × 16 grid of blocks per channel; per
+    LiDAR sweep the point count followed by each column's mean and standard deviation."""
+    out: dict[str, list[float]] = {}
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root).as_posix()
+        if not path.is_file() or not rel.startswith(FLOAT_DERIVED):
+            continue
+        if path.suffix == ".png":
+            img = layout.read_image(path).astype(np.float64)
+            h, w = img.shape[:2]
+            blocks = img.reshape(8, h // 8, 16, w // 16, 3).mean(axis=(1, 3))
+            out[rel] = [round(float(v), 3) for v in blocks.ravel()]
+        else:
+            pts = layout.read_lidar(path).astype(np.float64)
+            out[rel] = [float(len(pts)), *(round(float(v), 5) for v in (*pts.mean(0), *pts.std(0)))]
+    return out
+
+
 def _changed(got: dict[str, str], pinned: dict[str, str]) -> list[str]:
     return sorted(k for k in got.keys() | pinned.keys() if got.get(k) != pinned.get(k))
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_same_seed_gives_the_pinned_bytes(tmp_path: Path, workers: int):
-    root = S.generate(tmp_path / "set", 4, seed=11, lidar=True, image_size=(64, 128), workers=workers,
-                      progress=False)  # fmt: skip
+def _assert_pinned(root: Path, exact: dict[str, str], name: str) -> None:
     got = sha256s(root)
-    assert got == SMALL_LIDAR_SHA256, f"files whose bytes changed: {_changed(got, SMALL_LIDAR_SHA256)}"
+    bytes_pinned = {k: v for k, v in got.items() if not k.startswith(FLOAT_DERIVED) and k != "md5sums.txt"}
+    assert bytes_pinned == exact, f"files whose bytes changed: {_changed(bytes_pinned, exact)}"
+    # md5sums.txt lists every other file with its md5, relative paths
+    listed = dict(line.split()[::-1] for line in (root / "md5sums.txt").read_text().splitlines())
+    assert listed == {k: v for k, v in md5s(root).items() if k != "md5sums.txt"}
+    pinned = json.loads(PINNED_JSON.read_text())[name]
+    summary = content_summary(root)
+    assert summary.keys() == pinned.keys()
+    for rel, values in summary.items():
+        want = np.asarray(pinned[rel])
+        have = np.asarray(values)
+        assert have.shape == want.shape, rel
+        if rel.endswith(".png"):
+            worst = float(np.abs(have - want).max())
+            assert worst <= BLOCK_MEAN_TOL, f"{rel}: a block mean moved by {worst:.3f} levels"
+        else:
+            np.testing.assert_allclose(have, want, rtol=LIDAR_RTOL, atol=1e-3, err_msg=rel)
 
 
-def test_reference_size_set_gives_the_pinned_bytes(full_res_set: Path):
-    got = sha256s(full_res_set)
-    assert got == FULL_SIZE_SHA256, f"files whose bytes changed: {_changed(got, FULL_SIZE_SHA256)}"
+def _small_lidar_set(root: Path, workers: int = 1) -> Path:
+    return S.generate(root, 4, seed=11, lidar=True, image_size=(64, 128), workers=workers, progress=False)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_same_seed_gives_the_pinned_set(tmp_path: Path, workers: int):
+    _assert_pinned(_small_lidar_set(tmp_path / "set", workers), SMALL_LIDAR_SHA256, "small_lidar")
+
+
+def test_reference_size_set_gives_the_pinned_set(full_res_set: Path):
+    _assert_pinned(full_res_set, FULL_SIZE_SHA256, "full_size")
+
+
+def test_the_pins_catch_a_changed_renderer(tmp_path: Path, monkeypatch):
+    """A renderer that shades one per cent brighter fails the value pins (the tolerance is not too loose)."""
+    shade = S.render.shade
+    monkeypatch.setattr(S.render, "shade", lambda *a, **k: shade(*a, **k) * np.float32(1.01))
+    root = _small_lidar_set(tmp_path / "set")
+    with pytest.raises(AssertionError, match="a block mean moved"):
+        _assert_pinned(root, SMALL_LIDAR_SHA256, "small_lidar")
 
 
 def test_synth_verify_dataset_round_trip(full_res_set: Path):
@@ -386,3 +431,25 @@ def test_lidar_layout(tmp_path: Path):
     assert tree.dataformat_path("ouster_points").is_file() and verify(root).ok
     with pytest.raises(DatasetLayoutError, match="--lidar"):
         S.generate(root, 2, seed=0, lidar=False, image_size=SMALL, progress=False)
+
+
+if __name__ == "__main__":  # python tests/data/test_synthetic.py --repin: rewrite the value pins
+    import sys
+    import tempfile
+
+    if sys.argv[1:] != ["--repin"]:
+        sys.exit("usage: python tests/data/test_synthetic.py --repin")
+    with tempfile.TemporaryDirectory() as tmp:
+        pins = {
+            "small_lidar": content_summary(_small_lidar_set(Path(tmp) / "small")),
+            "full_size": content_summary(S.generate(Path(tmp) / "full", 6, seed=0, progress=False)),
+        }
+    # one file per line, so that a re-pin's diff shows which files moved
+    sets = [
+        f' "{name}": {{\n'
+        + ",\n".join(f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in files.items())
+        + "\n }"
+        for name, files in pins.items()
+    ]
+    PINNED_JSON.write_text("{\n" + ",\n".join(sets) + "\n}\n")
+    print(f"wrote {PINNED_JSON}")

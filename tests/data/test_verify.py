@@ -44,3 +44,39 @@ def test_verify_catches_a_changed_file_and_a_bad_split(copy_of: Path, capsys):
 def test_verify_missing_root(tmp_path: Path, capsys):
     assert main(["verify", str(tmp_path / "nowhere")]) == 1
     assert "does not exist" in capsys.readouterr().out
+
+
+def test_verify_lists_unknown_class_names_with_counts(copy_of: Path, capsys):
+    tree = layout.Layout(copy_of)
+    for k, extra in ((0, ["car", "Van"]), (2, ["car"])):
+        path = tree.label_path(layout.stem(k))
+        lines = [f"{name} 1.5 1.8 4.5 {10 + n} -5 -0.4 0.25" for n, name in enumerate(extra)]
+        path.write_text(path.read_text() + "".join(line + "\n" for line in lines))
+    assert main(["verify", str(copy_of), "--no-md5"]) == 0  # a note: the reference ignores them too
+    out = capsys.readouterr().out
+    assert "OK" in out and "objects in 4 readable files" in out and "Car " in out and "→ vehicle" in out
+    assert "3 objects have a class the class map does not list" in out
+    assert "Van: 1, car: 2 (did you mean Car?)" in out
+    assert (
+        main(["verify", str(copy_of), "--no-md5", "--class-map", "car=vehicle", "--class-map", "Van="]) == 0
+    )
+    out = capsys.readouterr().out
+    assert "car 2 → vehicle" in out and "Van 1 → ignored" in out and "does not list" not in out
+    assert main(["verify", str(copy_of), "--no-md5", "--class-map", "car"]) == 1
+    assert "expected NAME=GROUP" in capsys.readouterr().err
+
+
+def test_verify_names_each_implausible_label_line(copy_of: Path, capsys):
+    tree = layout.Layout(copy_of)
+    bad = {1: "Car 1.5 -1.8 4.5 10 -5 -0.4 0.25", 3: "Car 1.5 1.8 1e12 10 -5 -0.4 0.25"}
+    for k, line in bad.items():
+        path = tree.label_path(layout.stem(k))
+        path.write_text(path.read_text() + line + "\n")
+    assert main(["verify", str(copy_of), "--no-md5"]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED: 2 problem(s)" in out
+    for k in bad:
+        path = tree.label_path(layout.stem(k))
+        n_lines = len(path.read_text().splitlines())
+        assert f"{path}, line {n_lines}: size" in out
+    assert "w = -1.8 m must be > 0" in out and "exceeds the limit of 30 m" in out

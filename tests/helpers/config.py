@@ -58,3 +58,28 @@ TRAINED_RUN_OVERRIDES = [
     "trainer.log_every_n_steps=1",
     "model.viz_every_n_val_steps=1",
 ]
+
+
+#: Steps of ``CONFIDENT_RUN_OVERRIDES``: epochs of the tiny set's 6 training frames, 3 batches of 2 each.
+CONFIDENT_EPOCHS = 20
+#: A run whose model finds the tiny set's vehicles with confidence (probabilities near 0 and 1), for tests that
+#: compare thresholded maps: BCE with positives weighted ×10 and a constant lr of 3e-3 (the recipe of
+#: tests/test_overfit.py, which learns in tens of steps where the focal loss first predicts no cell at all), on a
+#: slimmer neck and BEV decoder than the default, no validation, no test.
+CONFIDENT_RUN_OVERRIDES = [
+    "logger=csv",
+    f"trainer.max_epochs={CONFIDENT_EPOCHS}",
+    "trainer.num_sanity_val_steps=0",
+    f"trainer.check_val_every_n_epoch={CONFIDENT_EPOCHS + 1}",
+    "test=false",
+    "model.viz_every_n_val_steps=0",
+    "model.optimizer.lr=3e-3",
+    "model.scheduler=null",
+    "loss=bce",
+    "+model.loss.pos_weight=10",
+    "neck=upsample_concat",
+    "model.neck.mid_channels=128",
+    "model.neck.out_channels=32",
+    "+model.sampler.bev_channels=64",
+    "+model.sampler.head_channels=32",
+]

@@ -1,14 +1,17 @@
 """A throw-away PostgreSQL cluster for tests: initdb in a temp dir, a free localhost port, torn down after use.
 
 PostgreSQL refuses to run as root, so under root the server commands run as the ``postgres`` system user on a
-directory owned by it. Tests that need the server use the ``postgres_url`` fixture of conftest.py; it skips (with
-the reason) only when the PostgreSQL binaries are not installed.
+directory owned by it. The server asks for a password (scram-sha-256; a fresh random one per server, in the URL it
+yields), so the tests see a password travel wherever the storage URL goes. Tests that need the server use the
+``postgres_url`` fixture of conftest.py; it skips (with the reason) only when the PostgreSQL binaries are not
+installed, and fails instead under ``CI=true`` (``helpers.ci.missing_program``).
 """
 
 from __future__ import annotations
 
 import os
 import pwd
+import secrets
 import shlex
 import shutil
 import socket
@@ -24,11 +27,14 @@ SERVER_USER = "postgres"
 
 
 def pg_bin_dir() -> Path | None:
-    """The directory holding initdb/pg_ctl ($PG_BIN, the PostgreSQL 15 package dir, or PATH), or None."""
-    candidates = [os.environ.get("PG_BIN"), DEFAULT_PG_BIN]
-    on_path = shutil.which("pg_ctl")
-    if on_path:
-        candidates.append(str(Path(on_path).parent))
+    """The directory holding initdb/pg_ctl ($PG_BIN alone when set; else the PostgreSQL 15 dir or PATH), or None."""
+    if os.environ.get("PG_BIN"):
+        candidates = [os.environ["PG_BIN"]]  # an explicit choice: no silent fallback to another install
+    else:
+        candidates = [DEFAULT_PG_BIN]
+        on_path = shutil.which("pg_ctl")
+        if on_path:
+            candidates.append(str(Path(on_path).parent))
     for candidate in candidates:
         if candidate and (Path(candidate) / "initdb").is_file() and (Path(candidate) / "pg_ctl").is_file():
             return Path(candidate)
@@ -52,8 +58,9 @@ def _as_server_user(cmd: list[str]) -> list[str]:
     return ["su", SERVER_USER, "-s", "/bin/sh", "-c", shlex.join(cmd)]
 
 
-def _run(cmd: list[str], what: str) -> None:
-    proc = subprocess.run(_as_server_user(cmd), capture_output=True, text=True, timeout=120)
+def _run(cmd: list[str], what: str, env: dict[str, str] | None = None) -> None:
+    full_env = {**os.environ, **(env or {})}
+    proc = subprocess.run(_as_server_user(cmd), capture_output=True, text=True, timeout=120, env=full_env)
     if proc.returncode != 0:
         raise RuntimeError(
             f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{proc.stdout}\n{proc.stderr}"
@@ -62,7 +69,8 @@ def _run(cmd: list[str], what: str) -> None:
 
 @contextmanager
 def postgres_server(database: str = "optuna") -> Iterator[str]:
-    """Start a fresh PostgreSQL cluster with one database; yield its SQLAlchemy URL; stop and delete it."""
+    """Start a fresh PostgreSQL cluster with one database and a password; yield its SQLAlchemy URL (password
+    included); stop and delete it."""
     bin_dir = pg_bin_dir()
     if bin_dir is None:
         raise FileNotFoundError(
@@ -76,6 +84,11 @@ def postgres_server(database: str = "optuna") -> Iterator[str]:
         for path in (base, sock_dir):
             os.chown(path, user.pw_uid, user.pw_gid)
     port = free_port()
+    password = secrets.token_urlsafe(12)
+    pwfile = base / "pwfile"
+    pwfile.write_text(password + "\n")
+    if os.geteuid() == 0:
+        os.chown(pwfile, user.pw_uid, user.pw_gid)
     started = False
     try:
         _run(
@@ -86,7 +99,8 @@ def postgres_server(database: str = "optuna") -> Iterator[str]:
                 "-U",
                 "postgres",
                 "-A",
-                "trust",
+                "scram-sha-256",
+                f"--pwfile={pwfile}",
                 "-E",
                 "UTF8",
                 "--no-sync",
@@ -112,8 +126,9 @@ def postgres_server(database: str = "optuna") -> Iterator[str]:
         _run(
             [str(bin_dir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", database],
             "createdb",
+            env={"PGPASSWORD": password},
         )
-        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/{database}"
+        yield f"postgresql+psycopg2://postgres:{password}@127.0.0.1:{port}/{database}"
     finally:
         if started:
             _run([str(bin_dir / "pg_ctl"), "-D", str(data_dir), "-m", "fast", "-w", "stop"], "pg_ctl stop")

@@ -1,7 +1,8 @@
 """A Hydra app on the real conf/ whose task stands in for training: ``python -m helpers.sweeper_task ...``.
 
 Its objective is a smooth function of γ; it writes a run record as ``bev360.train`` does, reports to the running
-trial's pruner like ``TrialPruning`` after one "epoch", and fails on request (environment variables below).
+trial's pruner like ``TrialPruning`` after one "epoch", and fails on request (environment variables below). It
+keeps its own command line (``cmdline.txt``, from ``/proc/self/cmdline``) so tests can check what ``ps`` shows.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def main(cfg: DictConfig) -> float:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "calls.txt", "a") as f:  # one line per call: a trial run twice shows two
         f.write(f"{os.getpid()}\n")
+    (out / "cmdline.txt").write_bytes(Path("/proc/self/cmdline").read_bytes().replace(b"\0", b" "))
     time.sleep(float(os.environ.get("FAKE_TRAIN_SLEEP", "0")))
     if f"{gamma:g}" in os.environ.get("FAIL_GAMMAS", "").split(","):
         raise RuntimeError(f"CUDA out of memory (simulated) at gamma {gamma:g}")
@@ -41,7 +43,9 @@ def main(cfg: DictConfig) -> float:
     trial.report(iou, step=0)
     if trial.should_prune():
         raise optuna.TrialPruned(f"pruned at epoch 0 (val/iou_100 {iou:.3f})")
-    if os.environ.get("CORRUPT_RECORD"):
+    if os.environ.get("CORRUPT_RECORD") == "directory":  # unreadable as a file, whoever reads it (root too)
+        (out / "metrics.json").mkdir()
+    elif os.environ.get("CORRUPT_RECORD"):
         (out / "metrics.json").write_text("{ not json")
     else:
         write_record(

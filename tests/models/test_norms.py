@@ -6,8 +6,10 @@ import copy
 
 import pytest
 import torch
+from hydra.utils import instantiate
 from torch import nn
 
+from bev360.config import compose_config
 from bev360.models.heads import DenseHeads
 from bev360.models.necks import AGPNeck, UpsampleConcatNeck
 from bev360.models.norms import InstanceNorm2d
@@ -20,6 +22,7 @@ CL = torch.channels_last
 def test_matches_torch_instance_norm_in_both_layouts(affine: bool) -> None:
     torch.manual_seed(0)
     ours, ref = InstanceNorm2d(6, affine=affine), nn.InstanceNorm2d(6, affine=affine)
+    ours.channels_last_fast_path = True
     if affine:
         with torch.no_grad():
             ours.weight.copy_(torch.rand(6) + 0.5)
@@ -66,6 +69,7 @@ def test_dense_modules_keep_channels_last_through_every_norm(module: nn.Module, 
     layouts: list[bool] = []
     for m in module.modules():
         if isinstance(m, InstanceNorm2d):
+            m.channels_last_fast_path = True
             m.register_forward_hook(lambda _m, _i, out: layouts.append(out.is_contiguous(memory_format=CL)))
     with torch.no_grad():
         got = module(*cl)
@@ -74,3 +78,20 @@ def test_dense_modules_keep_channels_last_through_every_norm(module: nn.Module, 
     got, want = (got, want) if isinstance(got, dict) else ({"y": got}, {"y": want})
     for k in want:
         torch.testing.assert_close(got[k], want[k], rtol=1e-4, atol=1e-4)
+
+
+def test_the_fast_path_is_off_by_default_so_the_plain_kernel_runs_bit_for_bit() -> None:
+    torch.manual_seed(0)
+    ours, ref = InstanceNorm2d(6, affine=True), nn.InstanceNorm2d(6, affine=True)
+    ref.load_state_dict(ours.state_dict())
+    x = (torch.randn(2, 6, 7, 9) * 3 + 1).contiguous(memory_format=CL)
+    assert torch.equal(ours(x), ref(x))
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_the_lit_module_sets_the_fast_path_on_every_norm_from_its_flag(fast: bool) -> None:
+    cfg = compose_config("train", ["experiment=quickstart", f"model.fast_instance_norm={str(fast).lower()}"])
+    module = instantiate(cfg.model)
+    norms = [m for m in module.net.modules() if isinstance(m, InstanceNorm2d)]
+    assert norms and all(m.channels_last_fast_path is fast for m in norms)
+    assert module.hparams["fast_instance_norm"] is fast

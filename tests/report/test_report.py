@@ -22,6 +22,7 @@ import pytest
 from bev360 import report as R
 from bev360.report.__main__ import main
 from helpers import report_fixtures as fx
+from helpers.ci import missing_program, run_test_node
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -387,6 +388,20 @@ def test_trial_and_its_run_folder_count_once(tmp_path):
     assert len(R.unique_records(runs, [trial])) == 1
 
 
+def test_storage_password_comes_from_the_environment_through_oc_env(tmp_path, monkeypatch, capsys):
+    url = fx.write_study(tmp_path / "s.db", name="g", gammas=(1.0,))
+    templated = url.replace(str(tmp_path), "${oc.env:H5_STUDY_DIR}")
+    monkeypatch.setenv("H5_STUDY_DIR", str(tmp_path))
+    assert main(["--storage", templated, "--study", "g", "--out", str(tmp_path / "r.html")]) == 0
+    assert "1 trials" in capsys.readouterr().out
+    monkeypatch.delenv("H5_STUDY_DIR")
+    with pytest.raises(SystemExit) as exit_:
+        main(["--storage", templated, "--study", "g", "--out", str(tmp_path / "r.html")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--storage" in err and "H5_STUDY_DIR" in err
+
+
 def test_storage_errors_are_clear_and_create_nothing(tmp_path):
     missing = tmp_path / "nope.db"
     with pytest.raises(FileNotFoundError, match="nope.db"):
@@ -521,9 +536,10 @@ def _chromium() -> str:
         path = shutil.which(name)
         if path:
             return path
-    pytest.skip(
+    missing_program(  # skips, or fails under CI=true
         "no Chromium on PATH (tried chromium, chromium-browser, google-chrome): apt-get install -y chromium"
     )
+    raise AssertionError("unreachable: missing_program skips or fails")
 
 
 def _browse(page: Path, tmp: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -626,6 +642,18 @@ def test_report_renders_in_chromium(rendered):
         assert sum(map(len, plots.points[f"gamma-{key}"].values())) == n_points
     assert sum(map(len, plots.points["efficiency"].values())) == len(fake.metrics) + len(trials)
     assert len([src for src in dom.images if src.startswith("data:image/png;base64,")]) == 3
+
+
+@pytest.mark.parametrize("ci", ["true", ""], ids=["ci-fails", "local-skips"])
+def test_missing_chromium_fails_under_ci_and_skips_otherwise(tmp_path, ci):
+    (tmp_path / "bin").mkdir()  # a PATH with no browser on it
+    node = f"{Path(__file__).relative_to(REPO)}::test_report_renders_in_chromium"
+    proc = run_test_node(node, {"PATH": str(tmp_path / "bin"), "CI": ci})
+    if ci:
+        assert proc.returncode == 1 and "1 failed" in proc.stdout, proc.stdout[-2000:]
+        assert "no Chromium on PATH" in proc.stdout and "CI=true" in proc.stdout
+    else:
+        assert proc.returncode == 0 and "1 skipped" in proc.stdout, proc.stdout[-2000:]
 
 
 def test_report_screenshot_is_readable(rendered):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import optuna
@@ -16,7 +17,7 @@ import pytest
 from optuna.trial import TrialState
 
 from bev360.record import read_record
-from bev360.study import open_storage
+from bev360.study import open_storage, trial_rows
 from helpers.sweeper_task import objective
 
 TESTS_DIR = Path(__file__).resolve().parents[1]
@@ -72,7 +73,7 @@ def test_study_resumes_to_n_trials_enqueued_points_first_once_each(tmp_path):
         record = read_record(run_dir / "metrics.json")
         assert t.user_attrs["iou_100"] == record.iou_100 and t.user_attrs["params_m"] == 2.0
         assert {"iou_50", "iou_20", "eff_score", "stage"} <= set(t.user_attrs)
-    assert "best: trial" in second.stdout and "optuna-dashboard" in second.stdout
+    assert "best: trial" in second.stdout and "python -m bev360.study.dashboard --storage" in second.stdout
 
 
 def test_sampler_draw_of_trial_n_does_not_depend_on_how_the_study_was_split(tmp_path):
@@ -114,12 +115,54 @@ def test_trial_below_the_median_is_pruned(tmp_path):
     assert second.intermediate_values == {0: pytest.approx(objective(5.0))}
 
 
-def test_unreadable_run_record_keeps_a_finished_trial_and_says_why(tmp_path):
-    proc = run_study(tmp_path, "hydra.sweeper.n_trials=1", *NO_PRUNING, env={"CORRUPT_RECORD": "1"})
+@pytest.mark.parametrize("fault", ["1", "directory"], ids=["corrupt", "unreadable"])
+def test_unreadable_run_record_keeps_a_finished_trial_and_says_why(tmp_path, fault):
+    proc = run_study(tmp_path, "hydra.sweeper.n_trials=1", *NO_PRUNING, env={"CORRUPT_RECORD": fault})
     assert proc.returncode == 0, proc.stderr[-3000:]
     (trial,) = [t for t in load(tmp_path).trials if t.state != TrialState.WAITING]
     assert trial.state == TrialState.COMPLETE and trial.value == pytest.approx(objective(0.0))
     assert "metrics.json" in trial.user_attrs["record_error"] and "iou_100" not in trial.user_attrs
+    reason = "malformed JSON" if fault == "1" else "cannot read the file"
+    assert reason in trial.user_attrs["record_error"]
+    assert "trial 0 is complete" in proc.stdout + proc.stderr  # and the sweep's log says so
+
+
+def orphan_in(study, gamma, lease_file, pid):
+    """A RUNNING trial at ``gamma``, recorded as a worker with ``lease_file`` and process ``pid`` records it."""
+    from bev360.study import LEASE_ATTR, worker_tag
+
+    study.enqueue_trial({"model.loss.gamma": gamma})
+    trial = study.ask()
+    trial.suggest_float("model.loss.gamma", 0.0, 5.0)
+    host = worker_tag().rpartition(":")[0]
+    attr = {"host": host, "worker": f"{host}:{pid}", "file": str(lease_file)}
+    study._storage.set_trial_system_attr(trial._trial_id, LEASE_ATTR, attr)
+    trial.set_user_attr("worker", f"{host}:{pid}")
+    return trial
+
+
+def test_orphaned_journal_trial_whose_pid_lives_on_is_reclaimed_and_rerun(tmp_path):
+    storage = f"journal:{tmp_path}/study.journal"
+    study = optuna.create_study(study_name="s", storage=open_storage(storage), direction="maximize")
+    # Its worker died; its pid now belongs to a live process that is no worker (this test); its lease is free.
+    lease = tmp_path / "study.journal.leases" / "dead.lock"
+    lease.parent.mkdir()
+    lease.touch()
+    orphan = orphan_in(study, 0.0, lease, os.getpid())
+    no_spread = "hydra.sweeper.enqueue=[]"  # so the re-queued trial is the first in the queue
+    proc = run_study(tmp_path, "hydra.sweeper.n_trials=2", no_spread, *NO_PRUNING, storage=storage)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    trials = load(tmp_path, storage=storage).trials
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    assert (
+        trials[orphan.number].state == TrialState.FAIL and "died" in trials[orphan.number].user_attrs["error"]
+    )
+    done = finished(load(tmp_path, storage=storage))
+    assert len(done) == 2
+    retry = next(t for t in done if t.system_attrs.get("failed_trial") == orphan.number)
+    assert retry.params == {"model.loss.gamma": 0.0} and retry.value == pytest.approx(objective(0.0))
+    assert "queued again" in proc.stdout + proc.stderr
+    assert f"queued again as trial {retry.number}" in trial_rows(load(tmp_path, storage=storage))[0]["error"]
 
 
 def test_bad_override_fails_before_any_trial(tmp_path):
@@ -161,6 +204,9 @@ def run_two_workers(tmp_path, storage, n_trials, sleep_s=2):
 def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
     run_two_workers(tmp_path, f"journal:{tmp_path}/study.journal", 4)
     assert all((tmp_path / "logs" / "optuna" / "s" / f"worker_{i}.log").is_file() for i in range(2))
+    # the workers found the storage in their environment, not on their command line
+    lines = [p.read_text() for p in (tmp_path / "logs" / "optuna" / "s").glob("trial_*/cmdline.txt")]
+    assert len(lines) >= 4 and all("worker=true" in c and "hydra.sweeper.storage" not in c for c in lines)
 
 
 @pytest.mark.slow
@@ -168,6 +214,139 @@ def test_two_workers_on_postgresql_run_every_trial_exactly_once(tmp_path, postgr
     # trials long enough that a worker which starts a few seconds late still gets some
     workers = run_two_workers(tmp_path, postgres_url, 6, sleep_s=5)
     assert len(workers) == 2, f"both workers should have run trials, got {workers}"
+
+
+def postgres_study(url, study="s"):
+    return optuna.load_study(study_name=study, storage=open_storage(url))
+
+
+@pytest.mark.slow
+def test_killed_postgres_worker_trial_is_queued_again_and_run_by_the_other(tmp_path, postgres_url):
+    """SIGKILL a worker mid-trial: its heartbeats stop, the trial is failed after the grace period and re-queued,
+    and the second worker runs it; the study ends with n finished trials and none RUNNING."""
+    beats = ["hydra.sweeper.heartbeat_interval=1", "hydra.sweeper.grace_period=3"]
+    # no enqueued spread: the re-queued trial is the only one waiting
+    args = [
+        sys.executable,
+        "-m",
+        "helpers.sweeper_task",
+        "hparams_search=gamma_optuna",
+        f"paths.log_dir={tmp_path}/logs",
+        f"hydra.sweeper.storage={postgres_url}",
+        "hydra.sweeper.study_name=s",
+        "hydra.sweeper.n_trials=3",
+        "hydra.sweeper.enqueue=[]",
+        *NO_PRUNING,
+        *beats,
+    ]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")])}
+    victim = subprocess.Popen(
+        args,
+        cwd=REPO,
+        env={**env, "FAKE_TRAIN_SLEEP": "300"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        running = []
+        while not running and time.monotonic() < deadline and victim.poll() is None:
+            time.sleep(0.5)
+            try:
+                study = postgres_study(postgres_url)
+            except KeyError:  # not created yet
+                continue
+            running = [t for t in study.trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+        assert running, "the first worker never started a trial"
+        assert running[0].user_attrs["worker"].endswith(f":{victim.pid}")
+        time.sleep(2)  # a heartbeat or two on record
+        victim.kill()
+    finally:
+        victim.kill()
+        victim.wait()
+    killed = running[0].number
+    survivor = subprocess.run(
+        args, cwd=REPO, env={**env, "FAKE_TRAIN_SLEEP": "1"}, capture_output=True, text=True, timeout=300
+    )
+    assert survivor.returncode == 0, survivor.stderr[-3000:]
+    trials = postgres_study(postgres_url).trials
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert trials[killed].state == TrialState.FAIL
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(done) == 3
+    rerun = [t for t in done if t.system_attrs.get("failed_trial") == killed]
+    assert len(rerun) == 1 and rerun[0].params == trials[killed].params  # the same point, run again
+    assert rerun[0].user_attrs["worker"] != trials[killed].user_attrs["worker"]
+    row = trial_rows(postgres_study(postgres_url))[killed]  # the trial table says what became of it
+    assert row["error"] == f"worker stopped (no heartbeat); queued again as trial {rerun[0].number}"
+
+
+@pytest.mark.slow
+def test_storage_password_stays_out_of_argv_logs_configs_records_and_report(tmp_path, postgres_url):
+    from sqlalchemy.engine import make_url
+
+    password = make_url(postgres_url).password
+    assert password and len(password) >= 12
+    # the documented way: the URL names the variable; the password lives in the environment only
+    templated = postgres_url.replace(f":{password}@", ":${oc.env:BEV360_STORAGE_PASSWORD}@")
+    env = {"BEV360_STORAGE_PASSWORD": password, "FAKE_TRAIN_SLEEP": "1"}
+    single = run_study(tmp_path, "hydra.sweeper.n_trials=1", *NO_PRUNING, storage=templated, env=env)
+    assert single.returncode == 0, single.stderr[-3000:]
+    # the job's config dump keeps the interpolation, not its value
+    hydra_yaml = (tmp_path / "logs" / "optuna" / "s" / "trial_0" / ".hydra" / "hydra.yaml").read_text()
+    assert "${oc.env:BEV360_STORAGE_PASSWORD}" in hydra_yaml
+    proc = run_study(
+        tmp_path,
+        "hydra.sweeper.n_trials=3",
+        "hydra.sweeper.workers=2",
+        *NO_PRUNING,
+        storage=templated,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(finished(postgres_study(postgres_url))) == 3
+    report = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bev360.report",
+            str(tmp_path / "logs"),
+            "--storage",
+            templated,
+            "--study",
+            "s",
+            "--out",
+            str(tmp_path / "report.html"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "BEV360_STORAGE_PASSWORD": password},
+    )
+    assert report.returncode == 0, report.stderr[-3000:]
+    page = (tmp_path / "report.html").read_text()
+    assert "postgres:***@127.0.0.1" in page  # the study table shows the storage, masked
+    shown = single.stdout + single.stderr + proc.stdout + proc.stderr + report.stdout + report.stderr
+    assert "postgres:***@127.0.0.1" in shown  # the trial table's title and the dashboard hint, masked
+    # trials 1 and 2 ran in the workers, whose command lines (as `ps` shows them) are checked below
+    workers = [
+        (tmp_path / "logs" / "optuna" / "s" / f"trial_{n}" / "cmdline.txt").read_text() for n in (1, 2)
+    ]
+    assert all("worker=true" in c and "hydra.sweeper.storage" not in c for c in workers)
+    assert password not in shown
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    names = {p.name for p in files}
+    assert {
+        "metrics.json",
+        "config.yaml",
+        "hydra.yaml",
+        "worker_0.log",
+        "report.html",
+        "cmdline.txt",
+    } <= names
+    leaked = [str(p) for p in files if password.encode() in p.read_bytes()]
+    assert not leaked, f"the password is in {leaked}"
 
 
 # ------------------------------------------------------------------------------------- real training
@@ -188,3 +367,20 @@ def test_real_study_of_two_smoke_trials_resumes_to_three(tmp_path, tiny_dataset)
         assert record.gamma == pytest.approx(t.params["model.loss.gamma"])
         for key in ("iou_100", "iou_50", "iou_20", "eff_score", "params_m"):
             assert t.user_attrs[key] == pytest.approx(getattr(record, key))
+
+
+@pytest.mark.parametrize("node", ["sampler", "pruner"])
+def test_sampler_and_pruner_targets_outside_the_registry_are_refused_unbuilt(tmp_path, node):
+    from bev360.registry import UnregisteredTargetError
+    from hydra_plugins.bev360_optuna_sweeper.sweeper import OptunaSweeper
+
+    marker = tmp_path / "built"
+    crafted = {"_target_": "builtins.open", "file": str(marker), "mode": "w"}
+    sweeper = OptunaSweeper(
+        study_name="s", storage=None, direction="maximize", n_trials=1, params=None, enqueue=[], workers=1,
+        timeout=None, max_failures=None, worker=False,
+        sampler=crafted if node == "sampler" else None, pruner=crafted if node == "pruner" else None,
+    )  # fmt: skip
+    with pytest.raises(UnregisteredTargetError, match=rf"(?s)hydra\.sweeper\.{node}.*builtins\.open"):
+        sweeper._sampler() if node == "sampler" else sweeper._pruner()
+    assert not marker.exists()

@@ -1,4 +1,5 @@
-"""``python -m bev360.data``: generate (synth), check (verify), look at (show) and fetch (download) datasets.
+"""``python -m bev360.data``: generate (synth), check (verify), look at (show), render panoramas of (equirect) and fetch
+(download) datasets.
 
 Exit codes: 0 success, 1 a problem with the data or its files (the message says which file and the fix),
 2 bad command-line usage.
@@ -36,10 +37,29 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _class_map_option(entries: Sequence[str] | None) -> dict[str, str | None] | None:
+    """``--class-map NAME=GROUP`` entries (an empty GROUP ignores NAME) over the default map; None if none."""
+    if not entries:
+        return None
+    from bev360.data.targets import DEFAULT_CLASS_MAP
+
+    class_map = dict(DEFAULT_CLASS_MAP)
+    for entry in entries:
+        name, sep, group = entry.partition("=")
+        if not sep or not name:
+            raise ValueError(
+                f"--class-map {entry!r}: expected NAME=GROUP, e.g. car=vehicle (or Van= to ignore)"
+            )
+        class_map[name] = group or None
+    return class_map
+
+
 def _cmd_verify(args: argparse.Namespace) -> int:
     from bev360.data.verify import verify
 
-    report = verify(args.root, args.version, check_md5=not args.no_md5)
+    report = verify(
+        args.root, args.version, check_md5=not args.no_md5, class_map=_class_map_option(args.class_map)
+    )
     print(report.format())
     return 0 if report.ok else 1
 
@@ -57,11 +77,27 @@ def _cmd_show(args: argparse.Namespace) -> int:
         return 1
     item = dataset[args.index]
     labels = layout.read_labels(dataset.layout.label_path(item["stem"]))
-    picture = show_sample(item, labels=labels)
+    picture = show_sample(item, labels=labels, grid=dataset.grid)
     path = save_png(args.out, picture)
     print(
         f"{path}: frame {item['stem']} ({len(labels)} labelled objects), {picture.shape[1]}×{picture.shape[0]} px"
     )
+    return 0
+
+
+def _cmd_equirect(args: argparse.Namespace) -> int:
+    from bev360.data.synthetic.writer import write_equirect
+
+    folder = write_equirect(
+        args.root,
+        seed=args.seed,
+        height=args.height,
+        out=args.out,
+        frames=args.frames,
+        progress=not args.quiet,
+    )
+    count = len(list(folder.glob("*.png")))
+    print(f"{folder}: {count} equirectangular panoramas ({2 * args.height}×{args.height} px)")
     return 0
 
 
@@ -99,13 +135,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
 
-    p = sub.add_parser("verify", help="check layout, frame counts, timestamps, split and md5 sums")
+    p = sub.add_parser(
+        "verify", help="check layout, frame counts, timestamps, split, label lines and classes, md5 sums"
+    )
     p.add_argument("root", help="dataset root")
     p.add_argument("--version", default="initial", choices=layout.VERSIONS)
     p.add_argument("--no-md5", action="store_true", help="skip the md5 check (fast)")
+    p.add_argument(
+        "--class-map",
+        action="append",
+        metavar="NAME=GROUP",
+        help="add or change one label name of the default class map, as data.class_map does (GROUP vehicle or "
+        "pedestrian; empty to ignore the name); repeatable",
+    )
     p.set_defaults(func=_cmd_verify)
 
-    p = sub.add_parser("show", help="write a PNG: frame with projected 3D boxes beside its BEV targets")
+    p = sub.add_parser(
+        "show",
+        help="write a PNG: the frame with its projected 3D boxes above labelled BEV panels of its targets "
+        "(segmentation with box footprints, centre heatmap, |offset|; metres, range squares, legend)",
+    )
     p.add_argument("root", help="dataset root")
     p.add_argument("--index", type=int, default=0, help="item index within --split (default 0)")
     p.add_argument("--out", required=True, help="PNG file to write")
@@ -113,6 +162,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", default="initial", choices=layout.VERSIONS)
     p.add_argument("--target-mode", default="legacy", choices=("legacy", "exact"))
     p.set_defaults(func=_cmd_show)
+
+    p = sub.add_parser(
+        "equirect",
+        help="ray-cast 2:1 equirectangular panoramas of a synthetic set's frames (for predict input_format=equirect)",
+    )
+    p.add_argument("root", help="a synthetic dataset root (written by `synth`)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="the seed `synth` used (default 0); checked on frame 0"
+    )
+    p.add_argument("--height", type=int, default=512, help="panorama height H (width 2H; default 512)")
+    p.add_argument("--out", default=None, help="folder for <stem>.png (default ROOT/equirect)")
+    p.add_argument("--frames", type=int, default=None, help="only the first N frames (default all)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_equirect)
 
     p = sub.add_parser("download", help="download a release from Hugging Face, then verify it")
     p.add_argument(

@@ -7,16 +7,22 @@ both ``val_dataloader`` and ``test_dataloader``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import math
+import warnings
+from collections.abc import Iterator, Mapping, Sequence, Sized
 from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
-from torch.utils.data import DataLoader, Sampler
+from lightning.pytorch.utilities.seed import isolate_rng
+from torch.utils.data import RandomSampler, Sampler
+from torchdata.stateful_dataloader import StatefulDataLoader
 
 from bev360.data import layout
 from bev360.data.dataset import Dur360BEVDataset, collate_bev
+from bev360.data.targets import check_class_map
 from bev360.geometry.grid import BEVGrid
 
 
@@ -24,6 +30,100 @@ def _is_dataset(root: Path, version: str) -> bool:
     tree = layout.Layout(root)
     folder = tree.data_dir("image")
     return folder.is_dir() and tree.split_path(version).is_file() and any(folder.glob("*.png"))
+
+
+#: Key of the train loader's position in the data module's checkpoint state.
+TRAIN_LOADER_KEY = "train_loader"
+
+#: Default ``data.timeout``: seconds a loader waits for a worker's next batch before it gives up (0: no limit).
+DEFAULT_TIMEOUT_S = 120.0
+
+
+class DataLoaderTimeoutError(RuntimeError):
+    """No batch came from the loader's worker processes within ``data.timeout`` seconds."""
+
+
+class ResumableRandomSampler(RandomSampler):
+    """torch's ``RandomSampler`` order (a fresh permutation per epoch), resumable in the middle of an epoch.
+
+    Each epoch draws its seed from torch's default generator as ``RandomSampler`` does without a generator, so the
+    order and the draws match a plain shuffled DataLoader; the seed is kept, and ``state_dict`` (seed, indices
+    handed out) lets the loader rebuild the rest of the epoch after a restart. It stays a ``RandomSampler`` so that
+    Lightning sees a shuffled loader (under DDP it swaps in its DistributedSampler, as for any shuffled loader).
+    """
+
+    def __init__(self, data_source: Sized) -> None:
+        super().__init__(data_source)
+        self._seed: int | None = None
+        self._yielded = 0
+        self._resume: tuple[int, int] | None = None
+
+    def __iter__(self) -> Iterator[int]:
+        # A generator: the seed is drawn at the first index, as RandomSampler draws it.
+        if self._resume is not None:
+            (seed, skip), self._resume = self._resume, None
+        else:
+            seed, skip = int(torch.empty((), dtype=torch.int64).random_().item()), 0
+        self._seed, self._yielded = seed, skip
+        generator = torch.Generator()
+        generator.manual_seed(seed)
+        for position, index in enumerate(RandomSampler(self.data_source, generator=generator)):
+            if position >= skip:
+                self._yielded = position + 1
+                yield index
+
+    def state_dict(self) -> dict[str, int | None]:
+        """This epoch's seed (None before the first epoch) and how many indices it has handed out."""
+        return {"seed": self._seed, "yielded": self._yielded}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Make the next epoch the rest of the stored one: its seed, less the indices already handed out."""
+        seed = state.get("seed")
+        self._resume = None if seed is None else (int(seed), int(state.get("yielded", 0)))
+
+
+class BEVDataLoader(StatefulDataLoader):
+    """A ``StatefulDataLoader``: Lightning keeps its position in checkpoints, so a resumed fit finishes the epoch.
+
+    Two additions. An iterator rebuilt from a stored position leaves the global random generators as they were: an
+    uninterrupted run draws nothing at that point, so the flips and pillars after a resume stay the same. And a
+    worker that delivers nothing within ``timeout`` seconds raises ``DataLoaderTimeoutError``, naming
+    ``data.timeout``.
+    """
+
+    def __iter__(self) -> Iterator[Any]:
+        if self.next_iter_state is not None:
+            with isolate_rng(include_cuda=False):
+                iterator = super().__iter__()
+        else:
+            iterator = super().__iter__()
+        return _TimeoutNamingIterator(iterator, float(self.timeout))
+
+
+class _TimeoutNamingIterator:
+    """Passes the loader's batches through; the worker timeout becomes an error naming ``data.timeout``."""
+
+    def __init__(self, iterator: Iterator[Any], timeout: float) -> None:
+        self._iterator = iterator
+        self._timeout = timeout
+
+    def __iter__(self) -> _TimeoutNamingIterator:
+        return self
+
+    def __len__(self) -> int:
+        return len(self._iterator)  # type: ignore[arg-type]  # DataLoader iterators are sized
+
+    def __next__(self) -> Any:
+        try:
+            return next(self._iterator)
+        except RuntimeError as err:
+            if self._timeout <= 0 or "timed out" not in str(err):
+                raise
+            raise DataLoaderTimeoutError(
+                f"data.timeout={self._timeout:g}: no batch came from the DataLoader workers within "
+                f"{self._timeout:g} s (a worker is stuck reading or decoding a frame, or the storage is too slow). "
+                "Check the dataset's storage, or raise data.timeout (0 waits without limit)"
+            ) from err
 
 
 class Dur360BEVDataModule(L.LightningDataModule):
@@ -45,12 +145,25 @@ class Dur360BEVDataModule(L.LightningDataModule):
         synthetic: Mapping[str, Any] | None = None,
         grid: BEVGrid | Mapping[str, Any] | None = None,
         cache: bool = False,
+        class_map: Mapping[str, str | None] | None = None,
+        label_limits: layout.LabelLimits | Mapping[str, float] | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
     ) -> None:
         super().__init__()
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if (
+            isinstance(timeout, bool)
+            or not isinstance(timeout, (int, float))
+            or not math.isfinite(timeout)
+            or timeout < 0
+        ):
+            raise ValueError(
+                f"data.timeout={timeout!r}: must be a number of seconds >= 0 (how long a loader waits for a "
+                "worker's batch; 0: no limit)"
+            )
         if synthetic is not None and not isinstance(synthetic, Mapping):
             raise TypeError(
                 f"synthetic must be a mapping of generate() arguments or None, got {type(synthetic).__name__}"
@@ -61,6 +174,8 @@ class Dur360BEVDataModule(L.LightningDataModule):
         self.num_workers = int(num_workers)
         self.pin_memory = bool(pin_memory)
         self.persistent_workers = bool(persistent_workers)
+        #: Seconds a loader waits for a worker's batch (0: no limit); without workers there is nothing to wait for.
+        self.timeout = float(timeout)
         self.shuffle_train = bool(shuffle_train)
         self.drop_last = bool(drop_last)
         self.synthetic = None if synthetic is None else dict(synthetic)
@@ -71,9 +186,14 @@ class Dur360BEVDataModule(L.LightningDataModule):
             "classes": tuple(classes),
             "grid": grid,
             "cache": bool(cache),
+            # checked here, so a bad data.class_map or data.label_limits fails when the config is instantiated
+            "class_map": check_class_map(class_map),
+            "label_limits": layout.LabelLimits.of(label_limits),
         }
         self.train_set: Dur360BEVDataset | None = None
         self.val_set: Dur360BEVDataset | None = None
+        #: The train loader's position from a mid-epoch checkpoint, applied to the next train loader built.
+        self._train_loader_state: dict[str, Any] | None = None
 
     def prepare_data(self) -> None:
         """Generate the synthetic dataset into ``root`` when asked to and nothing is there yet."""
@@ -99,20 +219,27 @@ class Dur360BEVDataModule(L.LightningDataModule):
         if self.val_set is None:
             self.val_set = Dur360BEVDataset(self.root, split="val", **self.dataset_kwargs)
 
-    def _loader(self, dataset: Dur360BEVDataset | None, train: bool) -> DataLoader:
+    def _loader(self, dataset: Dur360BEVDataset | None, train: bool) -> BEVDataLoader:
         if dataset is None:
             raise RuntimeError("call setup() before asking for a dataloader")
-        sampler = None if train else self._eval_sampler(dataset)
-        return DataLoader(
+        sampler: Sampler | None
+        if train:
+            sampler = ResumableRandomSampler(dataset) if self.shuffle_train else None
+        else:
+            sampler = self._eval_sampler(dataset)
+        # No `shuffle=`: Lightning reads a passed shuffle flag before the sampler to decide whether its DDP sampler
+        # shuffles; the sampler (a RandomSampler or not) says it.
+        return BEVDataLoader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=self.shuffle_train if train else False,
             sampler=sampler,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,
             collate_fn=collate_bev,
             drop_last=self.drop_last if train else False,
+            # DataLoader's timeout concerns worker processes only (without workers it must be 0)
+            timeout=self.timeout if self.num_workers > 0 else 0,
         )
 
     def _eval_sampler(self, dataset: Dur360BEVDataset) -> Sampler | None:
@@ -130,18 +257,60 @@ class Dur360BEVDataModule(L.LightningDataModule):
             dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False
         )
 
-    def train_dataloader(self) -> DataLoader:
-        """Shuffled (by default) loader over ``train_indices``."""
-        return self._loader(self.train_set, train=True)
+    def train_dataloader(self) -> BEVDataLoader:
+        """Shuffled (by default) loader over ``train_indices``; checkpoints keep its position within the epoch."""
+        loader = self._loader(self.train_set, train=True)
+        if self._train_loader_state is not None:
+            trainer = self.trainer
+            if trainer is not None and trainer.world_size > 1:
+                # Lightning rebuilds the loader around its DistributedSampler, and the position does not carry over.
+                warnings.warn(
+                    "resuming in the middle of an epoch under several processes: the train loader's position is "
+                    "not restored, so this epoch's remaining batches are drawn afresh (the resume is not exact); "
+                    "resume from an end-of-epoch checkpoint (epoch_*.ckpt) for an exact one",
+                    stacklevel=2,
+                )
+            loader.load_state_dict(self._train_loader_state)
+            self._train_loader_state = None
+        return loader
 
-    def val_dataloader(self) -> DataLoader:
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the data module: the train loader's position when written mid-epoch.
+
+        Lightning stores that position too, but restores its copy only into a train loader built after the loop
+        state is loaded; a model whose ``configure_optimizers`` reads ``trainer.estimated_stepping_batches`` (the
+        OneCycle schedule) has it built earlier, and the copy is dropped (Lightning issue #20550). The data module
+        is restored before that point, so ``train_dataloader`` starts the rest of the epoch from its own copy.
+        """
+        trainer = self.trainer
+        if trainer is None:
+            return {}
+        loader = trainer.train_dataloader
+        # No iterator yet: nothing to resume (and the loader's state_dict would start one to read its state).
+        if not isinstance(loader, BEVDataLoader) or loader._iterator is None:
+            return {}
+        # Between epochs (all of this epoch's batches taken, e.g. a checkpoint at validation end) there is nothing to
+        # resume: the next epoch starts afresh, also when limit_train_batches ended it before the loader did.
+        if trainer.fit_loop.epoch_loop.batch_progress.current.ready >= trainer.num_training_batches:
+            return {}
+        state = loader.state_dict()
+        if state.get("_iterator_finished", True):
+            return {}
+        return {TRAIN_LOADER_KEY: state}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Keep a stored train-loader position for the next ``train_dataloader``."""
+        state = state_dict.get(TRAIN_LOADER_KEY)
+        self._train_loader_state = dict(state) if isinstance(state, Mapping) else None
+
+    def val_dataloader(self) -> BEVDataLoader:
         """In-order loader over the held-out block (``test_indices``); under DDP split across ranks unpadded."""
         return self._loader(self.val_set, train=False)
 
-    def test_dataloader(self) -> DataLoader:
+    def test_dataloader(self) -> BEVDataLoader:
         """Same as ``val_dataloader`` (unpadded under DDP too): the reference has a single held-out block."""
         return self._loader(self.val_set, train=False)
 
-    def predict_dataloader(self) -> DataLoader:
+    def predict_dataloader(self) -> BEVDataLoader:
         """In-order loader over the held-out block."""
         return self._loader(self.val_set, train=False)

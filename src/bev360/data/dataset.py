@@ -4,10 +4,21 @@ Facts: docs/reference.md (#dataset-layout: layout, split pickle; #reference-load
 quirks). Differences from the reference, on purpose: ``len`` is the number of split items, not timestamp lines
 (#quirk-length-counts-timestamp-lines); empty frames give ``boxes`` of shape (0, 7), not (0, 9)
 (#quirk-empty-frame-box-shape); LiDAR and oxts are read only when asked (#quirk-lidar-loaded-every-sample).
+
+Construction reads every label file of the split once: each line must pass the plausibility check
+(``layout.LabelLimits``), so a bad line stops the run before training with its file and line, and the class
+names are counted, so names the class map does not list are reported in one warning per split
+(``UnknownLabelClassWarning``) instead of silently emptying targets frame after frame. The scan costs about
+0.2 ms per frame (90 ms for the 480-frame synthetic set on a busy 2-core machine; some 3 s for the 16,407 frames
+of the initial release, more from a cold disk), and unlike counting during the first epoch it needs no
+bookkeeping across loader workers and reports before training starts. A frame that fails later (a corrupt PNG,
+a file changed since) raises ``FrameLoadError`` naming its stem, split and file.
 """
 
 from __future__ import annotations
 
+import warnings
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,8 +29,18 @@ import torch
 from torch.utils.data import Dataset
 
 from bev360.data import layout
+from bev360.data.errors import FrameLoadError, UnknownLabelClassWarning
 from bev360.data.images import raw_to_upright
-from bev360.data.targets import CLASS_GROUPS, MODES, class_boxes, rasterize_labels
+from bev360.data.targets import (
+    CLASS_GROUPS,
+    MODES,
+    ClassMap,
+    check_class_map,
+    class_boxes,
+    describe_unknown,
+    rasterize_labels,
+    unknown_classes,
+)
 from bev360.geometry.grid import BEVGrid
 
 SPLITS = ("train", "val", "all")
@@ -59,6 +80,11 @@ class Dur360BEVDataset(Dataset):
     256 × 512) on machines where decoding competes with training for the cores. Each loader worker holds the
     items it loaded, so pair it with ``persistent_workers``. Items share their cached tensors: do not modify
     them in place.
+
+    ``class_map`` (label name → class group or None; default ``targets.DEFAULT_CLASS_MAP``) and ``label_limits``
+    (``layout.LabelLimits`` or a mapping of its fields) are the config's ``data.class_map`` and
+    ``data.label_limits``. After construction ``class_counts`` holds the objects per label name in the split and
+    ``unknown_classes`` those the class map does not list.
     """
 
     def __init__(
@@ -73,6 +99,8 @@ class Dur360BEVDataset(Dataset):
         image_size: Sequence[int] | None = None,
         grid: BEVGrid | Mapping[str, Any] | None = None,
         cache: bool = False,
+        class_map: ClassMap | None = None,
+        label_limits: layout.LabelLimits | Mapping[str, Any] | None = None,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
@@ -93,6 +121,8 @@ class Dur360BEVDataset(Dataset):
         self.image_size = _as_image_size(image_size)
         self.grid = _as_grid(grid)
         self.cache = bool(cache)
+        self.class_map = check_class_map(class_map)
+        self.label_limits = layout.LabelLimits.of(label_limits)
         self._items: dict[int, dict[str, Any]] = {}
 
         self.stems = layout.check_layout(
@@ -113,6 +143,27 @@ class Dur360BEVDataset(Dataset):
                     f"{len(self.stems)} frames",
                     self.layout.root,
                 )
+        self.class_counts = self._count_classes()
+        self.unknown_classes = unknown_classes(self.class_counts, self.class_map)
+        if self.unknown_classes:
+            n = sum(self.unknown_classes.values())
+            warnings.warn(
+                f"{n} labelled object(s) in the {split!r} split of {self.layout.root} have a class name that the "
+                f"class map (data.class_map) does not list, and are ignored: "
+                f"{describe_unknown(self.unknown_classes, self.class_map)}. Map each name to a class group "
+                f"(e.g. +data.class_map.{next(iter(self.unknown_classes))}=vehicle) or to null to ignore it "
+                "without this warning",
+                UnknownLabelClassWarning,
+                stacklevel=2,
+            )
+
+    def _count_classes(self) -> Counter[str]:
+        """Objects per label name over the split; checks every line (errors name the file and line)."""
+        counts: Counter[str] = Counter()
+        for index in self.indices:
+            path = self.layout.label_path(self.stems[int(index)])
+            counts.update(obj.cls for obj in layout.read_labels(path, self.label_limits))
+        return counts
 
     def __len__(self) -> int:
         return int(self.indices.size)
@@ -138,23 +189,43 @@ class Dur360BEVDataset(Dataset):
         return {**item, "image": item["image"].float().div_(255.0)}
 
     def _load(self, index: int) -> dict[str, Any]:
-        """Frame ``index`` of the sorted stems, image still uint8."""
+        """Frame ``index`` of the sorted stems, image still uint8; any failure → FrameLoadError naming it."""
         stem = self.stems[index]
-        objects = layout.read_labels(self.layout.label_path(stem))
-        targets = rasterize_labels(objects, mode=self.target_mode, classes=self.classes, grid=self.grid)
-        item: dict[str, Any] = {
-            "image": self._load_image(stem),
-            "bev_seg": torch.from_numpy(targets["bev_seg"]),
-            "center": torch.from_numpy(targets["center"]),
-            "offset": torch.from_numpy(targets["offset"]),
-            "boxes": torch.from_numpy(class_boxes(objects, "vehicle").astype(np.float32)),
-            "stem": stem,
-            "index": index,
-        }
-        if self.load_lidar:
-            item["points"] = torch.from_numpy(layout.read_lidar(self.layout.lidar_path(stem)))
-        if self.load_oxts:
-            item["oxts"] = torch.from_numpy(layout.read_oxts(self.layout.oxts_path(stem)))
+        path = self.layout.label_path(stem)  # the file being read, for the error
+        try:
+            objects = layout.read_labels(path, self.label_limits)
+            targets = rasterize_labels(
+                objects, mode=self.target_mode, classes=self.classes, grid=self.grid, class_map=self.class_map
+            )
+            boxes = class_boxes(objects, "vehicle", self.class_map).astype(np.float32)
+            path = self.layout.image_path(stem)
+            item: dict[str, Any] = {
+                "image": self._load_image(stem),
+                "bev_seg": torch.from_numpy(targets["bev_seg"]),
+                "center": torch.from_numpy(targets["center"]),
+                "offset": torch.from_numpy(targets["offset"]),
+                "boxes": torch.from_numpy(boxes),
+                "stem": stem,
+                "index": index,
+            }
+            if self.load_lidar:
+                path = self.layout.lidar_path(stem)
+                item["points"] = torch.from_numpy(layout.read_lidar(path))
+            if self.load_oxts:
+                path = self.layout.oxts_path(stem)
+                item["oxts"] = torch.from_numpy(layout.read_oxts(path))
+        except MemoryError:
+            raise
+        except Exception as err:
+            raise FrameLoadError(
+                f"frame {stem} of the {self.split!r} split could not be loaded from {path}: "
+                f"{type(err).__name__}: {err}. Fix or regenerate that file; `python -m bev360.data verify "
+                f"{self.layout.root}` checks the layout, every label line and the md5 sums",
+                stem=stem,
+                split=self.split,
+                path=path,
+                index=index,
+            ) from err
         return item
 
     def __repr__(self) -> str:

@@ -1,4 +1,4 @@
-"""Exceptions raised by the data layer: bad dataset trees, bad files, bad downloads."""
+"""Exceptions and warnings of the data layer: bad dataset trees, bad files, failed frames, bad downloads."""
 
 from __future__ import annotations
 
@@ -42,6 +42,31 @@ class DatasetFormatError(DatasetLayoutError, ValueError):
         self.line = line
         where = f"{path}" if line is None else f"{path}, line {line}"
         super().__init__(f"{where}: {problem}", hint=False)
+
+
+class FrameLoadError(DatasetLayoutError):
+    """One frame could not be read, decoded or rasterised: names the frame's stem, its split and the file.
+
+    The dataset raises it from the original error (``__cause__``). It can also be built from its message alone,
+    which is how a DataLoader worker's error is raised again in the main process.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        stem: str | None = None,
+        split: str | None = None,
+        path: str | Path | None = None,
+        index: int | None = None,
+    ) -> None:
+        self.stem, self.split, self.index = stem, split, index
+        self.path = None if path is None else Path(path)
+        super().__init__(message, hint=False)
+
+
+class UnknownLabelClassWarning(UserWarning):
+    """Label files name classes that the class map (``data.class_map``) does not know; they were ignored."""
 
 
 class DatasetDownloadError(RuntimeError):

@@ -2,6 +2,13 @@
 
 Facts: docs/reference.md#dataset-layout (tree, naming, file formats, split pickle) and #image-files (image
 reading). This is the only module that knows a file name or a byte layout; everything else asks it.
+
+Every label line is checked for plausibility (``LabelLimits``; bev360's limits, not the reference's): the
+three sizes finite and strictly positive and at most ``MAX_BOX_SIZE_M`` = 30 m each (longer than any road
+vehicle: 2.5× a 12 m bus), the centre finite with |x|, |y| ≤ ``MAX_CENTRE_XY_M`` = 200 m (four times the BEV
+grid's ±50 m, docs/reference.md#bev-grid) and |z| ≤ ``MAX_CENTRE_Z_M`` = 20 m (the sensor rides about 2 m above
+the road), the yaw finite (any angle: it is periodic). A value past these is a unit or column mix-up, not an
+object; the limits are configurable as ``data.label_limits``.
 """
 
 from __future__ import annotations
@@ -10,11 +17,13 @@ import hashlib
 import importlib
 import io
 import json
+import math
 import os
 import pickle
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -30,6 +39,12 @@ __all__ = [
     "VEHICLE_CLASSES",
     "LIDAR_FIELDS",
     "OXTS_FIELDS",
+    "LABEL_TOKENS",
+    "MAX_BOX_SIZE_M",
+    "MAX_CENTRE_XY_M",
+    "MAX_CENTRE_Z_M",
+    "LabelLimits",
+    "LABEL_LIMITS",
     "DatasetLayoutError",
     "DatasetFormatError",
     "Layout",
@@ -76,6 +91,14 @@ VEHICLE_CLASSES = ("Car", "Bus", "Truck")
 LIDAR_FIELDS = ("x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range")
 #: Values on the first line of an oxts file; angles in radians (docs/reference.md#oxts-files).
 OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw")
+#: The 8 tokens of a label line, in file order (docs/reference.md#label-files).
+LABEL_TOKENS = ("class", "h", "w", "l", "x", "y", "z", "yaw")
+#: Largest plausible box side in metres (height, width and length alike; see the module docstring).
+MAX_BOX_SIZE_M = 30.0
+#: Largest plausible |x| and |y| of a box centre in metres (see the module docstring).
+MAX_CENTRE_XY_M = 200.0
+#: Largest plausible |z| of a box centre in metres (see the module docstring).
+MAX_CENTRE_Z_M = 20.0
 
 _PREFIXES = {"initial": "0000", "extended": "1000", "complete": None}
 _SPLIT_FILES = {
@@ -264,11 +287,78 @@ class LabelObject:
     __hash__ = None  # type: ignore[assignment]
 
 
-def read_labels(path: str | Path) -> list[LabelObject]:
+@dataclass(frozen=True)
+class LabelLimits:
+    """Plausibility limits of a label line, in metres (the config's ``data.label_limits``)."""
+
+    max_size_m: float = MAX_BOX_SIZE_M
+    max_xy_m: float = MAX_CENTRE_XY_M
+    max_z_m: float = MAX_CENTRE_Z_M
+
+    def __post_init__(self) -> None:
+        for name in ("max_size_m", "max_xy_m", "max_z_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < np.inf:
+                raise ValueError(
+                    f"data.label_limits.{name} must be a positive finite number of metres, got {value!r}"
+                )
+            object.__setattr__(self, name, float(value))
+
+    @classmethod
+    def of(cls, limits: LabelLimits | Mapping[str, Any] | None) -> LabelLimits:
+        """``limits`` as LabelLimits: None → the defaults, a mapping → its fields (unknown keys refused)."""
+        if limits is None:
+            return LABEL_LIMITS
+        if isinstance(limits, LabelLimits):
+            return limits
+        if isinstance(limits, Mapping):
+            known = {f.name for f in fields(cls)}
+            unknown = sorted(str(k) for k in limits if k not in known)
+            if unknown:
+                raise ValueError(
+                    f"data.label_limits has unknown key(s) {unknown}; its keys are {sorted(known)}"
+                )
+            return cls(**limits)
+        raise TypeError(
+            f"data.label_limits must be a mapping of {[f.name for f in fields(cls)]}, got {type(limits).__name__}"
+        )
+
+    def problem(self, tokens: Sequence[str], values: Sequence[float]) -> str | None:
+        """What is implausible in one line's 7 numbers ``h w l x y z yaw`` (named by token), or None."""
+        for name, value in zip(tokens, values):
+            if not math.isfinite(value):
+                return f"non-finite value {name} = {value!r}"
+        sizes = dict(zip(tokens[:3], values[:3]))
+        for name, value in sizes.items():
+            if value <= 0:
+                return (
+                    f"size {name} = {value!r} m must be > 0 (sizes are h w l, docs/reference.md#label-files)"
+                )
+            if value > self.max_size_m:
+                return (
+                    f"size {name} = {value!r} m exceeds the limit of {self.max_size_m:g} m per side "
+                    "(raise data.label_limits.max_size_m if such objects are real)"
+                )
+        for name, value in zip(tokens[3:6], values[3:6]):
+            key, bound = ("max_z_m", self.max_z_m) if name == "z" else ("max_xy_m", self.max_xy_m)
+            if abs(value) > bound:
+                return (
+                    f"centre {name} = {value!r} m is outside |{name}| <= {bound:g} m "
+                    f"(raise data.label_limits.{key} if such positions are real)"
+                )
+        return None
+
+
+#: The default limits (see the module docstring).
+LABEL_LIMITS = LabelLimits()
+
+
+def read_labels(path: str | Path, limits: LabelLimits | None = None) -> list[LabelObject]:
     """Objects of one label file; lines are ``class h w l x y z yaw`` (KITTI size order,
-    docs/reference.md#label-files).
+    docs/reference.md#label-files), each checked against ``limits`` (default ``LABEL_LIMITS``).
     """
     path = Path(path)
+    limits = limits or LABEL_LIMITS
     if not path.is_file():
         raise DatasetFormatError(path, "label file is missing")
     objects = []
@@ -276,7 +366,7 @@ def read_labels(path: str | Path) -> list[LabelObject]:
         tokens = line.split()
         if not tokens:
             continue
-        if len(tokens) != 8:
+        if len(tokens) != len(LABEL_TOKENS):
             raise DatasetFormatError(
                 path,
                 f"expected 8 tokens 'class h w l x y z yaw', got {len(tokens)}: {line.strip()!r}",
@@ -286,19 +376,27 @@ def read_labels(path: str | Path) -> list[LabelObject]:
             h, w, length, x, y, z, yaw = (float(t) for t in tokens[1:])
         except ValueError:
             raise DatasetFormatError(path, f"non-numeric value in {line.strip()!r}", lineno) from None
-        values = np.array([x, y, z, length, w, h, yaw])
-        if not np.all(np.isfinite(values)):
-            raise DatasetFormatError(path, f"non-finite value in {line.strip()!r}", lineno)
-        objects.append(LabelObject(tokens[0], values))
+        problem = limits.problem(LABEL_TOKENS[1:], (h, w, length, x, y, z, yaw))
+        if problem is not None:
+            raise DatasetFormatError(path, f"{problem}: {line.strip()!r}", lineno)
+        objects.append(LabelObject(tokens[0], np.array([x, y, z, length, w, h, yaw])))
     return objects
 
 
-def write_labels(path: str | Path, objects: Sequence[LabelObject]) -> None:
-    """Write objects as ``class h w l x y z yaw`` lines (floats at full round-trip precision)."""
+def write_labels(path: str | Path, objects: Sequence[LabelObject], limits: LabelLimits | None = None) -> None:
+    """Write objects as ``class h w l x y z yaw`` lines (floats at full round-trip precision).
+
+    Refuses an object ``read_labels`` would refuse under the same ``limits``, so every written file reads back.
+    """
+    limits = limits or LABEL_LIMITS
     lines = []
-    for obj in objects:
+    for k, obj in enumerate(objects):
         x, y, z, dx, dy, dz, yaw = (float(v) for v in obj.box)
-        lines.append(" ".join([obj.cls] + [repr(v) for v in (dz, dy, dx, x, y, z, yaw)]))
+        values = (dz, dy, dx, x, y, z, yaw)
+        problem = limits.problem(LABEL_TOKENS[1:], values)
+        if problem is not None:
+            raise ValueError(f"write_labels {path}: object {k} ({obj.cls}): {problem}")
+        lines.append(" ".join([obj.cls] + [repr(v) for v in values]))
     _ensure_parent(path).write_text("".join(line + "\n" for line in lines), encoding="utf-8")
 
 

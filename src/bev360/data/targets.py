@@ -12,11 +12,18 @@ Two modes:
   overlapped cell the offset of its nearest object.
 
 All maps are float32 numpy arrays on the ``BEVGrid`` (200 × 200 at 0.5 m by default).
+
+Label names reach the class groups (``vehicle``, ``pedestrian``) through a class map (``data.class_map``): label
+name → group, or None for a name ignored on purpose. The default, ``DEFAULT_CLASS_MAP``, keeps the reference's
+classes (docs/reference.md#label-files): Car, Bus, Truck → vehicle (the benchmark's "Car"), Pedestrian →
+pedestrian; it also ignores by name the synthetic set's distractors (Cyclist, Pole, Tree), which the reference
+ignores like every class it does not keep. Matching is exact, case included: a name the map does not list is
+ignored and reported (``unknown_classes``), so an export that writes ``car`` adds ``car: vehicle`` to the map.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -32,6 +39,59 @@ MODES = ("legacy", "exact")
 #: Label-class groups that can become ``bev_seg`` channels; "vehicle" is the benchmark's "Car"
 #: (docs/reference.md#label-files).
 CLASS_GROUPS: dict[str, tuple[str, ...]] = {"vehicle": VEHICLE_CLASSES, "pedestrian": ("Pedestrian",)}
+#: Label names the synthetic generator writes for its distractors; ignored by name (bev360.data.synthetic).
+IGNORED_CLASSES = ("Cyclist", "Pole", "Tree")
+#: Label name → class group, or None (ignored on purpose): the reference's classes (see the module docstring).
+DEFAULT_CLASS_MAP: dict[str, str | None] = {
+    **{name: group for group, names in CLASS_GROUPS.items() for name in names},
+    **dict.fromkeys(IGNORED_CLASSES),
+}
+
+ClassMap = Mapping[str, str | None]
+
+
+def check_class_map(class_map: ClassMap | None = None) -> dict[str, str | None]:
+    """``class_map`` as a checked dict (None → ``DEFAULT_CLASS_MAP``); errors name the ``data.class_map`` key."""
+    if class_map is None:
+        return dict(DEFAULT_CLASS_MAP)
+    if not isinstance(class_map, Mapping):
+        raise TypeError(
+            f"data.class_map must map label names to a class group, got {type(class_map).__name__}"
+        )
+    checked: dict[str, str | None] = {}
+    for name, group in class_map.items():
+        if not isinstance(name, str) or not name or any(ch.isspace() for ch in name):
+            raise ValueError(
+                f"data.class_map: {name!r} is not a label name (one word, as the label files write it)"
+            )
+        if group is not None and group not in CLASS_GROUPS:
+            raise ValueError(
+                f"data.class_map.{name}: {group!r} is not a class group; map each label name to one of "
+                f"{tuple(CLASS_GROUPS)}, or to null to ignore it"
+            )
+        checked[name] = group
+    if "vehicle" not in checked.values():
+        raise ValueError(
+            f"data.class_map maps no label name to 'vehicle', so every vehicle target would be empty; "
+            f"the default is {DEFAULT_CLASS_MAP}"
+        )
+    return checked
+
+
+def unknown_classes(counts: Mapping[str, int], class_map: ClassMap | None = None) -> dict[str, int]:
+    """The entries of ``counts`` (label name → objects) whose name the class map does not list, by name."""
+    known = check_class_map(class_map)
+    return {name: n for name, n in sorted(counts.items()) if name not in known}
+
+
+def describe_unknown(unknown: Mapping[str, int], class_map: ClassMap | None = None) -> str:
+    """``"car: 12 (did you mean Car?), Van: 3"``: unknown names with their counts and a casing hint."""
+    by_lower = {name.lower(): name for name in check_class_map(class_map)}
+    parts = []
+    for name, n in unknown.items():
+        near = by_lower.get(name.lower())
+        parts.append(f"{name}: {n}" + (f" (did you mean {near}?)" if near else ""))
+    return ", ".join(parts)
 
 
 def _check_boxes(boxes: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
@@ -45,6 +105,10 @@ def _check_boxes(boxes: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
     if np.any(arr[:, 3:5] < 0):
         raise ValueError("boxes have a negative extent dx or dy")
     return arr
+
+
+#: Largest pixel coordinate the legacy raster's int32 corner cast holds.
+_INT32_MAX = np.iinfo(np.int32).max
 
 
 def _check_mode(mode: str) -> str:
@@ -77,6 +141,12 @@ def _legacy_footprint(box: np.ndarray, grid: BEVGrid) -> np.ndarray:
         (col0 + local[:, 0] * cos_t - local[:, 1] * sin_t, row0 + local[:, 0] * sin_t + local[:, 1] * cos_t),
         axis=1,
     )
+    if not np.all(np.abs(pts) < _INT32_MAX):
+        # The reference casts the corners to int32; past that range the cast wraps and the box vanishes.
+        raise ValueError(
+            f"box {box.tolist()} reaches pixel {np.abs(pts).max():.3g}, past the legacy raster's int32 corners; "
+            "check its size and position (read_labels refuses such lines)"
+        )
     mask = np.zeros(grid.shape, dtype=np.uint8)
     cv2.fillPoly(mask, [pts.astype(np.int32).reshape(-1, 1, 2)], 1)
     return mask.astype(bool)
@@ -167,13 +237,15 @@ def rasterize(
     return {"bev_seg": seg, "center": center[None], "offset": offset}
 
 
-def class_boxes(objects: Sequence[LabelObject], group: str = "vehicle") -> np.ndarray:
-    """(N, 7) float64 boxes of the objects whose class belongs to ``group`` ("vehicle" or "pedestrian")."""
+def class_boxes(
+    objects: Sequence[LabelObject], group: str = "vehicle", class_map: ClassMap | None = None
+) -> np.ndarray:
+    """(N, 7) float64 boxes of the objects whose class the class map sends to ``group``."""
     if group not in CLASS_GROUPS:
         raise ValueError(f"unknown class group {group!r}; expected one of {tuple(CLASS_GROUPS)}")
-    names = CLASS_GROUPS[group]
-    picked = [o.box for o in objects if o.cls in names]
-    return np.stack(picked) if picked else np.zeros((0, 7))
+    groups = check_class_map(class_map)
+    picked = [o.box for o in objects if groups.get(o.cls) == group]
+    return _check_boxes(np.stack(picked)) if picked else np.zeros((0, 7))
 
 
 def rasterize_labels(
@@ -181,8 +253,12 @@ def rasterize_labels(
     mode: str = "legacy",
     classes: Sequence[str] = ("vehicle",),
     grid: BEVGrid | None = None,
+    class_map: ClassMap | None = None,
 ) -> dict[str, np.ndarray]:
-    """Label objects → targets with one ``bev_seg`` channel per class group; centre/offset from vehicles only."""
+    """Label objects → targets with one ``bev_seg`` channel per class group; centre/offset from vehicles only.
+
+    ``class_map`` (label name → group or None; default ``DEFAULT_CLASS_MAP``) decides each object's group.
+    """
     _check_mode(mode)
     grid = grid or BEVGrid()
     classes = tuple(classes)
@@ -190,6 +266,7 @@ def rasterize_labels(
         raise ValueError(
             f"classes must be a non-empty list of distinct groups from {tuple(CLASS_GROUPS)}, got {classes}"
         )
-    seg = np.stack([_segmentation(class_boxes(objects, g), mode, grid) for g in classes])
-    center, offset = _center_offset(class_boxes(objects, "vehicle"), mode, grid)
+    groups = check_class_map(class_map)
+    seg = np.stack([_segmentation(class_boxes(objects, g, groups), mode, grid) for g in classes])
+    center, offset = _center_offset(class_boxes(objects, "vehicle", groups), mode, grid)
     return {"bev_seg": seg, "center": center[None], "offset": offset}

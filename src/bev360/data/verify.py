@@ -1,19 +1,25 @@
-"""Full check of a dataset root: layout, frames per modality, timestamp counts, split, md5 sums.
+"""Full check of a dataset root: layout, frames per modality, timestamp counts, split, labels, md5 sums.
 
 Unlike ``layout.check_layout`` (which stops at the first problem, for the dataset constructor), this
-collects every problem it finds and a summary table, for ``python -m bev360.data verify``.
+collects every problem it finds and a summary table, for ``python -m bev360.data verify``. The label check
+reads every label file: each line must pass ``layout.LabelLimits`` (a failure is a problem naming the file and
+line), and the objects are counted per class name, listing the names the class map does not know with their
+counts (a note, not a failure: the reference ignores unknown classes too).
 """
 
 from __future__ import annotations
 
 import os
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from bev360.data import layout
-from bev360.data.errors import DatasetLayoutError
+from bev360.data.errors import DatasetFormatError, DatasetLayoutError
+from bev360.data.targets import ClassMap, check_class_map, describe_unknown, unknown_classes
 
 __all__ = ["VerifyReport", "verify"]
 
@@ -29,6 +35,9 @@ class VerifyReport:
     rows: list[tuple[str, str, str, str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    #: Objects per label class name over every readable label file, and those the class map does not list.
+    class_counts: dict[str, int] = field(default_factory=dict)
+    unknown_classes: dict[str, int] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -174,6 +183,44 @@ def _check_split(tree: layout.Layout, report: VerifyReport, n_frames: int) -> No
         )
 
 
+def _check_labels(
+    tree: layout.Layout,
+    report: VerifyReport,
+    stems: list[str],
+    class_map: dict[str, str | None],
+    limits: layout.LabelLimits,
+) -> None:
+    """Every label file through the line check; class names counted and the unknown ones listed."""
+    counts: Counter[str] = Counter()
+    bad: list[str] = []
+    # A missing label file is reported by the modality check already.
+    files = [tree.label_path(s) for s in stems if tree.label_path(s).is_file()]
+    for path in files:
+        try:
+            counts.update(obj.cls for obj in layout.read_labels(path, limits))
+        except DatasetFormatError as err:
+            bad.append(str(err))
+    report.problems += bad[:_SHOW]
+    if len(bad) > _SHOW:
+        report.problems.append(f"... and {len(bad) - _SHOW} more label files fail the label check")
+    report.class_counts = dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+    report.unknown_classes = unknown_classes(counts, class_map)
+    listing = ", ".join(
+        f"{name} {n} → " + ((class_map[name] or "ignored") if name in class_map else "not mapped")
+        for name, n in report.class_counts.items()
+    )
+    report.notes.append(
+        f"labels: {sum(counts.values())} objects in {len(files) - len(bad)} readable files"
+        + (f": {listing}" if listing else "")
+    )
+    if report.unknown_classes:
+        report.notes.append(
+            f"labels: {sum(report.unknown_classes.values())} objects have a class the class map does not list "
+            f"(ignored by training): {describe_unknown(report.unknown_classes, class_map)}; map them in "
+            "data.class_map (or --class-map NAME=GROUP here)"
+        )
+
+
 def _check_md5(tree: layout.Layout, report: VerifyReport) -> None:
     path = tree.md5_path()
     if not path.is_file():
@@ -193,8 +240,20 @@ def _check_md5(tree: layout.Layout, report: VerifyReport) -> None:
         report.notes.append(f"md5: {len(listed)} files checked, all match")
 
 
-def verify(root: str | Path, version: str = "initial", check_md5: bool = True) -> VerifyReport:
-    """Check a dataset root completely and return a report (``report.ok``, ``report.format()``)."""
+def verify(
+    root: str | Path,
+    version: str = "initial",
+    check_md5: bool = True,
+    class_map: ClassMap | None = None,
+    label_limits: layout.LabelLimits | Mapping[str, float] | None = None,
+) -> VerifyReport:
+    """Check a dataset root completely and return a report (``report.ok``, ``report.format()``).
+
+    ``class_map`` and ``label_limits`` are those of the config (``data.class_map``, ``data.label_limits``;
+    default the built-in ones).
+    """
+    names = check_class_map(class_map)
+    limits = layout.LabelLimits.of(label_limits)
     tree = layout.Layout(Path(root))
     report = VerifyReport(tree.root, version)
     prefix = layout.version_prefix(version)
@@ -204,6 +263,8 @@ def verify(root: str | Path, version: str = "initial", check_md5: bool = True) -
     stems = _check_modalities(tree, report, prefix)
     if stems:
         _check_split(tree, report, len(stems))
+    if stems and tree.data_dir("labels").is_dir():
+        _check_labels(tree, report, stems, names, limits)
     if tree.data_dir("ouster_points").is_dir():
         try:
             layout.read_os1(tree.os1_path())

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, cast
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
+from bev360.models.hub import part_configs
+
+if TYPE_CHECKING:
+    from bev360.models.hub import ModelCardInfo
 
 
 class BEVNet(nn.Module):
@@ -31,6 +36,10 @@ class BEVNet(nn.Module):
     backbone: nn.Module
     neck: nn.Module
     sampler: nn.Module
+    #: The architecture parts of the config it was built from (``build_net``); None for a net of ready modules.
+    part_configs: dict[str, Any] | None
+    #: Input (H, W) the network was trained at, when known (``config.json``, the checkpoint's ``data.image_size``).
+    image_size: tuple[int, int] | None
 
     def __init__(
         self,
@@ -74,6 +83,8 @@ class BEVNet(nn.Module):
         self.rand_flip = (
             bool(getattr(sampler_module, "bev_flips", False)) if rand_flip is None else bool(rand_flip)
         )
+        self.part_configs = None
+        self.image_size = None
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """(B, 3, H, W) in [0, 1], H and W divisible by 16 → dict(seg, center, offset, mask), each (B, ·, R, C)."""
@@ -87,6 +98,71 @@ class BEVNet(nn.Module):
             feats = torch.where(flip, feats.flip(-1), feats)
         out = self.sampler(feats)  # on self.grid
         return out if self.upsample == 1 else upsample_outputs(out, self.upsample)
+
+    def deploy(self) -> BEVNet:
+        """Evaluation mode with the random flips off (``rand_flip``, the sampler's ``bev_flips``): a deterministic
+        function of the image, as inference and export need. Returns ``self``."""
+        self.eval()
+        self.rand_flip = False
+        if hasattr(self.sampler, "bev_flips"):
+            setattr(self.sampler, "bev_flips", False)  # noqa: B010  (a plain attribute, not a submodule)
+        return self
+
+    @property
+    def arch_config(self) -> dict[str, Any]:
+        """The ``config.json`` of this network (``bev360.models.hub``); needs a net built by ``build_net``."""
+        from bev360.models.hub import arch_config
+
+        return arch_config(self)
+
+    def save_pretrained(
+        self,
+        save_directory: str | Path,
+        *,
+        card: ModelCardInfo | None = None,
+        push_to_hub: bool = False,
+        repo_id: str | None = None,
+        token: str | None = None,
+        private: bool | None = None,
+    ) -> Path:
+        """Write ``model.safetensors``, ``config.json`` and the model card ``README.md`` (``bev360.models.hub``)."""
+        from bev360.models.hub import save_pretrained
+
+        return save_pretrained(
+            self,
+            save_directory,
+            card=card,
+            push_to_hub=push_to_hub,
+            repo_id=repo_id,
+            token=token,
+            private=private,
+        )
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        path_or_repo_id: str | Path,
+        *,
+        revision: str | None = None,
+        token: str | None = None,
+        map_location: str | torch.device = "cpu",
+        local_files_only: bool = False,
+    ) -> BEVNet:
+        """An eval-ready network from a pretrained folder or Hub repository id (``save_pretrained``'s layout).
+
+        ``net(image)`` with ``image`` (B, 3, H, W) in [0, 1] at ``net.image_size`` returns a dict whose ``seg``
+        holds the vehicle logits (B, 1, R, C). ``config.json`` is data: every ``_target_`` in it is checked
+        against ``bev360.registry`` before anything is built.
+        """
+        from bev360.models.hub import from_pretrained
+
+        return from_pretrained(
+            path_or_repo_id,
+            revision=revision,
+            token=token,
+            map_location=map_location,
+            local_files_only=local_files_only,
+        )
 
     def param_breakdown(self) -> dict[str, int]:
         """Parameter count per part: backbone, neck, sampler (decoder and heads included)."""
@@ -147,7 +223,7 @@ def build_net(
     stride = _get(model_cfg, "lattice_stride")
     lattice = out_grid.coarsened(1 if stride is None else stride, _get(model_cfg, "lattice_heights"))
     neck_cfg = _get(model_cfg, "neck")
-    return BEVNet(
+    net = BEVNet(
         backbone=_instantiate(_get(model_cfg, "backbone")),
         sampler=_instantiate(_get(model_cfg, "sampler")),
         neck=None if neck_cfg is None else _instantiate(neck_cfg),
@@ -155,6 +231,8 @@ def build_net(
         camera=cam,
         out_grid=out_grid,
     )
+    net.part_configs = part_configs(model_cfg)
+    return net
 
 
 def _get(cfg: Any, key: str) -> Any:

@@ -78,7 +78,8 @@ class SparseLayout:
                 f"SparseLayout indices must be (N, 3) [batch, row, col], got {tuple(indices.shape)}"
             )
         self.indices = indices.long()
-        self.batch_size = int(batch_size)
+        # Not int(): under torch.export a symbolic batch size stays symbolic (a dynamic batch dimension).
+        self.batch_size = batch_size
         self.shape = (int(shape[0]), int(shape[1]))
         h, w = self.shape
         n = self.indices.shape[0]
@@ -111,10 +112,10 @@ class SparseLayout:
     ) -> SparseLayout:
         """Layout of every cell of a ``batch_size × H × W`` grid in raster order (as ``from_mask`` of all True)."""
         h, w = int(shape[0]), int(shape[1])
-        flat = torch.arange(int(batch_size) * h * w, device=device)
+        flat = torch.arange(batch_size * h * w, device=device)
         # Built from the shape alone: no nonzero, hence no device→host sync, and the index map is the raster index.
         indices = torch.stack((flat // (h * w), (flat // w) % h, flat % w), dim=1)
-        return cls(indices, batch_size, (h, w), index_map=flat.view(int(batch_size), h, w))
+        return cls(indices, batch_size, (h, w), index_map=flat.view(batch_size, h, w))
 
     @classmethod
     def from_mask(cls, mask: Tensor) -> SparseLayout:
@@ -130,7 +131,7 @@ class SparseLayout:
     # ------------------------------------------------------------------ properties
     @property
     def num_sites(self) -> int:
-        return int(self.indices.shape[0])
+        return self.indices.shape[0]
 
     @property
     def device(self) -> torch.device:
@@ -145,6 +146,8 @@ class SparseLayout:
     @property
     def occupancy(self) -> float:
         """Fraction of the B·H·W cells that are active."""
+        if self.is_full:  # known without dividing sizes, which a symbolic batch size cannot be
+            return 1.0
         h, w = self.shape
         return self.num_sites / float(self.batch_size * h * w)
 

@@ -23,6 +23,9 @@ def _default_storage(study: str) -> str:
 
 def study_sources(studies: Sequence[str], storages: Sequence[str]) -> list[tuple[str, str | None]]:
     """Pair --study and --storage options into (storage, study name or None for all studies)."""
+    from bev360.study.storage import resolve_url
+
+    storages = [resolve_url(s, "--storage") for s in storages]
     if not storages:
         return [(_default_storage(name), name) for name in studies]
     if not studies:
@@ -52,7 +55,17 @@ def parser() -> argparse.ArgumentParser:
         "--storage",
         action="append",
         default=[],
-        help=f"Optuna storage URL or SQLite file (repeatable; default {DEFAULT_RUNS_DIR}/optuna/<study>.db)",
+        help=(
+            f"Optuna storage URL or SQLite file (repeatable; default {DEFAULT_RUNS_DIR}/optuna/<study>.db); a "
+            "password as '${oc.env:BEV360_STORAGE_PASSWORD}', read from the environment, not the command line"
+        ),
+    )
+    p.add_argument(
+        "--storage-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds to wait for a SQLite study another process holds locked (default 60)",
     )
     p.add_argument("--out", default="reports/index.html", help="HTML file to write (default %(default)s)")
     p.add_argument("--top-k", type=int, default=10, help="best runs listed (default %(default)s)")
@@ -62,6 +75,8 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: collect runs and trials, write the HTML report, print where it went."""
+    from bev360.study.storage import StorageError  # imports optuna, so not at module level
+
     cli = parser()
     args = cli.parse_args(argv)
     issues: list[dict] = []
@@ -77,10 +92,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         trials: list[dict] = []
         studies: list[dict] = []
         for storage, name in sources:
-            t, s = collect_studies(storage, name, issues)
+            t, s = collect_studies(storage, name, issues, timeout=args.storage_timeout)
             trials += t
             studies += s
-    except (FileNotFoundError, KeyError, ValueError) as err:
+    except (FileNotFoundError, KeyError, ValueError, StorageError) as err:
         cli.error(str(err.args[0]) if isinstance(err, KeyError) else str(err))
     path = render_html(
         runs, trials, args.out, studies=studies, issues=issues, top_k=args.top_k, title=args.title

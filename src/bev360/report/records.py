@@ -8,7 +8,6 @@ import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit, urlunsplit
 
 from bev360.record import IOU_FIELDS, METRICS_FILE, PARAM_FIELDS, RecordError, RunRecord, read_record
 
@@ -159,12 +158,10 @@ def storage_url(storage: str | Path) -> str:
 
 
 def redact(url: str) -> str:
-    """A storage URL fit to print: any password replaced by ***."""
-    parts = urlsplit(url)
-    if parts.password is None:
-        return url
-    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
-    return urlunsplit(parts._replace(netloc=netloc))
+    """A storage URL fit to print: any password replaced by *** (``bev360.study.display_url``)."""
+    from bev360.study.storage import display_url
+
+    return display_url(url)
 
 
 def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -> dict[str, Any] | None:
@@ -197,15 +194,33 @@ def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -
 
 
 def collect_studies(
-    storage: str | Path, study_name: str | None = None, issues: list[dict] | None = None
+    storage: str | Path,
+    study_name: str | None = None,
+    issues: list[dict] | None = None,
+    *,
+    timeout: float | None = None,
 ) -> tuple[list[dict], list[dict]]:
-    """COMPLETE trials of one study (or every study in ``storage``) as records, and one summary per study."""
+    """COMPLETE trials of one study (or every study in ``storage``) as records, and one summary per study.
+
+    A storage that cannot be read (corrupt, locked for longer than ``timeout`` s, unreachable) raises
+    ``bev360.study.StorageError``, which names it.
+    """
+    from bev360.study import storage_errors
+
+    url = storage_url(storage)
+    with storage_errors(url):
+        return _collect_studies(url, study_name, issues, timeout)
+
+
+def _collect_studies(
+    url: str, study_name: str | None, issues: list[dict] | None, timeout: float | None
+) -> tuple[list[dict], list[dict]]:
     import optuna
 
     from bev360.study import open_storage
+    from bev360.study.storage import DEFAULT_TIMEOUT_S
 
-    url = storage_url(storage)
-    opened = open_storage(url)
+    opened = open_storage(url, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout)
     names = [s.study_name for s in optuna.get_all_study_summaries(opened, include_best_trial=False)]
     if study_name is not None:
         if study_name not in names:

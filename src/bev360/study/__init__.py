@@ -7,28 +7,51 @@ imported here, so reading a study stays light.
 """
 
 from bev360.study.space import SearchSpace, SearchSpaceError, hydra_value
-from bev360.study.storage import default_storage, open_storage
+from bev360.study.storage import (
+    StorageError,
+    default_storage,
+    display_url,
+    lease_dir,
+    open_storage,
+    storage_errors,
+)
 from bev360.study.trials import (
     FINISHED,
+    LEASE_ATTR,
+    RequeueTrial,
+    WorkerLease,
     enqueue_missing,
-    fail_dead_local_trials,
     finished_trials,
+    lease_is_held,
     print_study,
+    reclaim_orphaned_trials,
+    requeue_callback,
+    tracked_running_trials,
     trial_rows,
     worker_tag,
 )
 
 __all__ = [
     "FINISHED",
+    "LEASE_ATTR",
+    "RequeueTrial",
     "SearchSpace",
     "SearchSpaceError",
+    "StorageError",
+    "WorkerLease",
     "default_storage",
+    "display_url",
     "enqueue_missing",
-    "fail_dead_local_trials",
     "finished_trials",
     "hydra_value",
+    "lease_dir",
+    "lease_is_held",
     "open_storage",
     "print_study",
+    "reclaim_orphaned_trials",
+    "requeue_callback",
+    "storage_errors",
+    "tracked_running_trials",
     "trial_rows",
     "worker_tag",
 ]

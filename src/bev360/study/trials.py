@@ -1,14 +1,23 @@
-"""Trials of a study: what counts as finished, enqueued points, trials whose worker died, the trial table."""
+"""Trials of a study: what counts as finished, enqueued points, worker leases and the trials of dead workers,
+the trial table."""
 
 from __future__ import annotations
 
+import copy
+import fcntl
 import os
 import socket
-from collections.abc import Mapping, Sequence
+import uuid
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import optuna
+from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
+
+from bev360.study.storage import display_url
 
 #: States that count towards ``n_trials``.
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
@@ -45,45 +54,153 @@ def worker_tag() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def fail_dead_local_trials(study: optuna.Study) -> list[int]:
-    """Mark FAIL the RUNNING trials whose worker process on this host is gone; returns their numbers.
+#: Trial system attr naming the lease of the worker running it: ``{"host": ..., "file": path or None}``.
+LEASE_ATTR = "bev360:lease"
 
-    Heartbeats do the same for database storages after their grace period; the journal file has no heartbeat,
-    and a killed process would otherwise leave a trial RUNNING for ever (and counted as running).
+#: The storage URL (it may hold a password) as the sweeper hands it to the processes it starts: its
+#: ``hydra.sweeper.workers`` and, around each launch, the trial's job. The environment, never a command line.
+STORAGE_ENV = "BEV360_SWEEPER_STORAGE"
+
+#: ``<study name>:<trial number>``: the trial a sweep job reports to, set by the sweeper around each launch, so a
+#: job in another process (a submitit job) finds its trial in the storage of :data:`STORAGE_ENV`.
+TRIAL_ENV = "BEV360_SWEEPER_TRIAL"
+
+
+class WorkerLease:
+    """An exclusive ``flock`` on a lock file of this worker's own, held for as long as the worker runs trials.
+
+    The kernel drops the lock when the process dies, however it dies (SIGKILL, OOM killer), so a RUNNING trial
+    whose lease file is not locked has lost its worker; a pid alone cannot tell, since it may have been reused.
+    ``directory`` None (a database server, shared by several machines) holds nothing: heartbeats cover those.
+    """
+
+    def __init__(self, directory: Path | None) -> None:
+        self.path: Path | None = None
+        self._fd: int | None = None
+        if directory is None:
+            return
+        directory.mkdir(parents=True, exist_ok=True)
+        self.path = directory / f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}.lock"
+        self._fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o600)
+        fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a fresh file: nobody else can hold it
+
+    def attr(self) -> dict[str, Any]:
+        """The value of :data:`LEASE_ATTR` for a trial this worker runs."""
+        return {"host": socket.gethostname(), "worker": worker_tag(), "file": self.path and str(self.path)}
+
+    def release(self) -> None:
+        """Drop the lock and delete the file (the trials this worker ran are finished by now)."""
+        if self._fd is None:
+            return
+        assert self.path is not None
+        self.path.unlink(missing_ok=True)
+        os.close(self._fd)  # closing the last descriptor releases the flock
+        self._fd = None
+
+    def __enter__(self) -> WorkerLease:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def lease_is_held(path: str | Path) -> bool:
+    """Whether some live process holds the lease file ``path`` (a missing file is held by nobody)."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
+class RequeueTrial(RetryHeartbeatStaleTrialCallback):
+    """Optuna's retry callback: a copy of the dead trial (same parameters) is queued, without the dead worker's
+    lease, tag and error, at most ``max_retry`` times per original trial."""
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        trial = copy.copy(trial)
+        trial.system_attrs = {k: v for k, v in trial.system_attrs.items() if k != LEASE_ATTR}
+        trial.user_attrs = {k: v for k, v in trial.user_attrs.items() if k not in ("worker", "error")}
+        super().__call__(study, trial)
+
+
+def requeue_callback(max_retry: int) -> RequeueTrial:
+    """The callback that re-queues a trial whose worker died (stale heartbeat or free lease)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return RequeueTrial(max_retry=max_retry)
+
+
+def reclaim_orphaned_trials(
+    study: optuna.Study, requeue: Callable[[optuna.Study, FrozenTrial], None]
+) -> list[int]:
+    """Fail, and hand to ``requeue``, the RUNNING trials of this host whose worker's lease nobody holds.
+
+    Returns their numbers. Trials without a lease file (a database server's) are left to heartbeats
+    (``optuna.storages.fail_stale_trials``).
     """
     host = socket.gethostname()
-    failed = []
+    reclaimed = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        tag = str(trial.user_attrs.get("worker", ""))
-        trial_host, _, pid = tag.rpartition(":")
-        if trial_host != host or not pid.isdigit() or _pid_alive(int(pid)):
+        lease = trial.system_attrs.get(LEASE_ATTR)
+        if not isinstance(lease, dict) or not lease.get("file") or lease.get("host") != host:
+            continue
+        if lease_is_held(lease["file"]):
             continue
         # Study has no public handle on its storage; optuna-integration's callbacks use `_storage` the same way.
+        storage = study._storage
         try:
-            study._storage.set_trial_user_attr(trial._trial_id, "error", f"worker process {tag} died")
-            study._storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
+            storage.set_trial_user_attr(
+                trial._trial_id,
+                "error",
+                f"worker {lease.get('worker')} died (its lease {lease['file']} is free)",
+            )
+            if not storage.set_trial_state_values(trial._trial_id, TrialState.FAIL):
+                continue
         except optuna.exceptions.UpdateFinishedTrialError:
-            continue  # another worker of this host got there first
-        failed.append(trial.number)
-    return failed
+            continue  # another worker of this host got there first, or the trial just finished
+        Path(lease["file"]).unlink(missing_ok=True)
+        requeue(study, copy.deepcopy(storage.get_trial(trial._trial_id)))
+        reclaimed.append(trial.number)
+    return reclaimed
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def tracked_running_trials(study: optuna.Study) -> list[FrozenTrial]:
+    """RUNNING trials whose worker's death would be noticed: a lease file, or heartbeats on a database."""
+    heartbeats = isinstance(study._storage, optuna.storages.RDBStorage) and bool(
+        study._storage.get_heartbeat_interval()
+    )
+    out = []
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        lease = trial.system_attrs.get(LEASE_ATTR)
+        if isinstance(lease, dict) and (lease.get("file") or heartbeats):
+            out.append(trial)
+    return out
 
 
 def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
     """One row per trial: number, state, parameters, objective value, IoUs, run dir and error."""
+    trials = sorted(study.get_trials(deepcopy=False), key=lambda t: t.number)
+    # A trial failed for its heartbeats cannot take an error attr any more; its queued copy names it.
+    retried = {
+        t.system_attrs["retry_history"][-1]: t.number for t in trials if t.system_attrs.get("retry_history")
+    }
     rows = []
-    for t in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
+    for t in trials:
         row: dict[str, Any] = {"trial": t.number, "state": t.state.name, **t.params, "value": t.value}
         row.update({k: t.user_attrs.get(k) for k in ("iou_100", "iou_50", "iou_20", "run_dir", "error")})
+        if t.state == TrialState.FAIL and t.number in retried:
+            row["error"] = (
+                f"{row['error'] or 'worker stopped (no heartbeat)'}; queued again as trial {retried[t.number]}"
+            )
         rows.append(row)
     return rows
 
@@ -98,7 +215,8 @@ def print_study(study: optuna.Study, storage: str, metric: str) -> None:
 
     rows = trial_rows(study)
     names = sorted({k for t in study.get_trials(deepcopy=False) for k in t.params})
-    table = Table(title=f"study {study.study_name} ({storage})")
+    shown = display_url(storage)  # never a password (README "Sweeps and dashboards")
+    table = Table(title=f"study {study.study_name} ({shown})")
     for col in ("trial", "state", *names, metric, "iou_100", "iou_50", "iou_20", "error"):
         table.add_column(col, justify="right" if col not in ("state", "error") else "left")
     for row in rows:
@@ -110,4 +228,6 @@ def print_study(study: optuna.Study, storage: str, metric: str) -> None:
     if study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         best = study.best_trial
         console.print(f"best: trial {best.number}, {metric} = {best.value:.4f}, params {best.params}")
-    console.print(f"dashboard: optuna-dashboard {storage.removeprefix('journal:')}", soft_wrap=True)
+    # the masked URL, with the password named as the environment variable the dashboard resolves in-process
+    target = shown.replace(":***@", ":${oc.env:BEV360_STORAGE_PASSWORD}@") if shown != storage else storage
+    console.print(f"dashboard: python -m bev360.study.dashboard --storage '{target}'", soft_wrap=True)

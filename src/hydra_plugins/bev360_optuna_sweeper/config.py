@@ -28,6 +28,13 @@ class OptunaSweeperConf:
     workers: int = 1
     timeout: float | None = None
     max_failures: int | None = None
+    #: database storages: seconds between a running trial's heartbeats, and the silence after which it is failed
+    heartbeat_interval: int = 30
+    grace_period: int = 120
+    #: times a trial whose worker died (stale heartbeat, free lease) is queued again with the same parameters
+    max_retry: int = 3
+    #: seconds to wait for a SQLite file another process holds locked before the sweep stops (exit status 2)
+    storage_timeout: float = 60.0
     #: set on the processes that ``workers`` starts; not for users
     worker: bool = False
 

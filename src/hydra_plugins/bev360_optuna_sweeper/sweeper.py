@@ -8,13 +8,28 @@ study and runs only what is missing), ``sampler`` and ``pruner`` (``_target_`` n
 workers), ``params`` (Hydra sweep syntax, see ``bev360.study.space``), and ours: ``enqueue`` (points run first, once
 per study; a point whose trial failed runs again on resume), ``workers`` (K processes on this machine sharing the
 storage), ``timeout`` (seconds after which no new trial starts), ``max_failures`` (failed trials in one call before
-the sweep stops with an error; null: n_trials).
+the sweep stops with an error; null: n_trials), ``heartbeat_interval`` / ``grace_period`` (database storages: a
+RUNNING trial silent for the grace period is failed), ``max_retry`` (times a trial whose worker died is queued
+again), ``storage_timeout`` (seconds to wait for a locked SQLite file).
+
+A worker that dies mid-trial is noticed by what it held: on a file storage (journal, SQLite) an exclusive lock on
+its lease file beside the storage (``bev360.study.WorkerLease``), which the kernel drops with the process; on a
+database, its heartbeats stopping. Either way the trial is failed and a copy with the same parameters is queued,
+which the next worker (or a rerun) picks up; a worker with nothing left to start waits for the running trials of
+the others. A storage that cannot be read (corrupt, locked, unreachable) stops the sweep with a one-line error that
+names it and exit status 2. Storage URLs are shown with the password masked, and the K worker processes receive
+the URL through the environment (:data:`bev360.study.trials.STORAGE_ENV`), never on their command line.
 
 Each trial is one Hydra job launched by the configured launcher (the local one by default) into
 ``hydra.sweep.dir/hydra.sweep.subdir`` — ``<log_dir>/optuna/<study>/trial_<n>`` in ``conf/hparams_search`` — and
 returns the task's ``optimized_metric``. A trial that raises is recorded FAIL with its error and the study goes on;
 one the pruner stops (``bev360.study.pruning.TrialPruning``) is PRUNED; the headline numbers of its run record
-(``metrics.json``) become its user attributes.
+(``metrics.json``) become its user attributes. Under a submitit launcher each job is its own process (a local
+process or a SLURM job): around each launch the sweeper exports the storage URL and ``<study>:<trial number>``
+(``bev360.study.trials.STORAGE_ENV`` / ``TRIAL_ENV``), through which the job's pruning callback reports to its
+trial in the storage. A job that dies without returning (killed, out of memory, its node lost: submitit's
+``UncompletedJobError`` / ``FailedJobError``) is recorded FAIL with submitit's error and counts towards
+``max_failures``, like a trial that raised; a launcher that cannot submit at all stops the sweep.
 """
 
 from __future__ import annotations
@@ -22,10 +37,12 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import subprocess
 import sys
 import time
 import warnings
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -34,6 +51,8 @@ from hydra.core.plugins import Plugins
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf
+
+from bev360.registry import check_targets
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +78,20 @@ class OptunaSweeper(Sweeper):
         timeout: float | None,
         max_failures: int | None,
         worker: bool,
+        heartbeat_interval: int = 30,
+        grace_period: int = 120,
+        max_retry: int = 3,
+        storage_timeout: float = 60.0,
     ) -> None:
         if direction not in ("maximize", "minimize"):
             raise ValueError(f"hydra.sweeper.direction must be maximize or minimize, got {direction!r}")
-        for key, value, low in (("n_trials", n_trials, 1), ("workers", workers, 1)):
+        for key, value, low in (
+            ("n_trials", n_trials, 1),
+            ("workers", workers, 1),
+            ("heartbeat_interval", heartbeat_interval, 1),
+            ("grace_period", grace_period, 1),
+            ("max_retry", max_retry, 0),
+        ):
             if value < low:
                 raise ValueError(f"hydra.sweeper.{key} must be >= {low}, got {value}")
         if max_failures is not None and max_failures < 1:
@@ -70,6 +99,10 @@ class OptunaSweeper(Sweeper):
         self.study_name, self.storage, self.direction = study_name, storage, direction
         self.n_trials, self.workers, self.worker = n_trials, workers, worker
         self.timeout, self.max_failures = timeout, max_failures
+        if storage_timeout <= 0:
+            raise ValueError(f"hydra.sweeper.storage_timeout must be > 0 seconds, got {storage_timeout}")
+        self.heartbeat_interval, self.grace_period = heartbeat_interval, grace_period
+        self.max_retry, self.storage_timeout = max_retry, storage_timeout
         self.sampler_cfg, self.pruner_cfg = sampler, pruner
         self.params = dict(params or {})
         self.enqueue = list(enqueue or [])
@@ -93,9 +126,24 @@ class OptunaSweeper(Sweeper):
     # ------------------------------------------------------------------ the pieces a sweep is made of
     def _storage_url(self) -> str:
         from bev360.study import default_storage
+        from bev360.study.trials import STORAGE_ENV
 
         assert self.config is not None
+        if self.worker and os.environ.get(STORAGE_ENV):
+            return os.environ[STORAGE_ENV]  # what the parent sweep opened, kept off the command line
         return self.storage or default_storage(str(self.config.paths.log_dir), self.study_name)
+
+    def _open_storage(self) -> Any:
+        from bev360.study import open_storage, requeue_callback
+
+        return open_storage(
+            self._storage_url(),
+            workers=1 if self.worker else self.workers,
+            timeout=self.storage_timeout,
+            heartbeat_interval=self.heartbeat_interval,
+            grace_period=self.grace_period,
+            stale_trial_callback=requeue_callback(self.max_retry),
+        )
 
     def _sampler(self, trial_number: int | None = None) -> Any:
         import optuna
@@ -106,6 +154,8 @@ class OptunaSweeper(Sweeper):
         seed = node.get("seed") if node is not None else None
         if trial_number is not None and seed is not None:
             kwargs["seed"] = int(seed) + trial_number
+        if node is not None:
+            check_targets(node, source="hydra.sweeper.sampler")
         sampler = instantiate(node, **kwargs) if node is not None else optuna.samplers.TPESampler()
         if not isinstance(sampler, optuna.samplers.BaseSampler):
             raise TypeError(f"hydra.sweeper.sampler built a {type(sampler).__name__}, not an optuna sampler")
@@ -116,24 +166,18 @@ class OptunaSweeper(Sweeper):
         return sampler
 
     def _pruner(self) -> Any:
-        import optuna
-        from hydra.utils import instantiate
+        from bev360.study.pruning import build_pruner
 
-        if self.pruner_cfg is None:
-            return optuna.pruners.NopPruner()
-        pruner = instantiate(self.pruner_cfg)
-        if not isinstance(pruner, optuna.pruners.BasePruner):
-            raise TypeError(f"hydra.sweeper.pruner built a {type(pruner).__name__}, not an optuna pruner")
-        return pruner
+        return build_pruner(self.pruner_cfg, source="hydra.sweeper.pruner")
 
     def _open_study(self, fixed: Sequence[str], enqueue: Sequence[Mapping[str, Any]]) -> Any:
         """Create or load the study (``load_if_exists``); refuses a stored study of the other direction."""
         import optuna
 
-        from bev360.study import enqueue_missing, open_storage
+        from bev360.study import display_url, enqueue_missing
 
         url = self._storage_url()
-        storage = open_storage(url, workers=1 if self.worker else self.workers)
+        storage = self._open_storage()
         study = optuna.create_study(
             study_name=self.study_name,
             storage=storage,
@@ -145,8 +189,8 @@ class OptunaSweeper(Sweeper):
         stored = study.direction.name.lower()
         if stored != self.direction:
             raise ValueError(
-                f"study {self.study_name!r} in {url} was created to {stored}, hydra.sweeper.direction says "
-                f"{self.direction}; use another hydra.sweeper.study_name"
+                f"study {self.study_name!r} in {display_url(url)} was created to {stored}, "
+                f"hydra.sweeper.direction says {self.direction}; use another hydra.sweeper.study_name"
             )
         enqueue_missing(study, enqueue)
         if "overrides" not in study.user_attrs:
@@ -160,7 +204,21 @@ class OptunaSweeper(Sweeper):
 
     # ------------------------------------------------------------------ sweep
     def sweep(self, arguments: list[str]) -> list[dict[str, Any]]:
-        """Run trials until the study holds ``n_trials`` finished ones (or timeout / too many failures)."""
+        """Run trials until the study holds ``n_trials`` finished ones (or timeout / too many failures).
+
+        A storage that cannot be read ends the process with its error on stderr and exit status 2.
+        """
+        from bev360.study import StorageError, storage_errors
+
+        try:
+            with storage_errors(self._storage_url()):
+                return self._sweep(arguments)
+        except StorageError as err:
+            # Bad input, not a bug: one line that names the storage, no traceback (Hydra would print one).
+            print(f"error: {err}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
+
+    def _sweep(self, arguments: list[str]) -> list[dict[str, Any]]:
         from bev360.study import SearchSpace, finished_trials, print_study
 
         space = SearchSpace.parse(self.params, arguments)
@@ -175,12 +233,14 @@ class OptunaSweeper(Sweeper):
             assert self.config is not None
             print_study(study, self._storage_url(), str(self.config.get("optimized_metric")))
         done = len(finished_trials(study))
-        running = len([t for t in study.get_trials(deepcopy=False) if t.state.name == "RUNNING"])
-        if done + running < self.n_trials and self.timeout is None:
+        states = Counter(t.state.name for t in study.get_trials(deepcopy=False))
+        # A worker's view is a snapshot while the other workers go on (one may be between a failed trial and its
+        # next): only the process that started the workers, or a single process, judges the study once it is done.
+        if done + states["RUNNING"] < self.n_trials and self.timeout is None and not self.worker:
             raise SweepError(
-                f"study {self.study_name!r} holds {done} of {self.n_trials} finished trials after "
-                f"{self._failure_budget()} failed ones in this call; fix the cause (see the trials' errors above) "
-                "and rerun the same command to continue"
+                f"study {self.study_name!r} holds {done} of {self.n_trials} finished trials "
+                f"({', '.join(f'{n} {k}' for k, n in sorted(states.items()))}) after this call; fix the cause "
+                "(see the trials' errors above) and rerun the same command to continue"
             )
         return [{"trial": t.number, "state": t.state.name, "value": t.value} for t in finished_trials(study)]
 
@@ -188,21 +248,40 @@ class OptunaSweeper(Sweeper):
         return self.max_failures if self.max_failures is not None else self.n_trials
 
     def _run_trials(self, study: Any, space: Any) -> None:
+        from bev360.study import WorkerLease, lease_dir
+
+        with WorkerLease(lease_dir(self._storage_url())) as lease:
+            self._trial_loop(study, space, lease)
+
+    def _trial_loop(self, study: Any, space: Any, lease: Any) -> None:
         import optuna
         from optuna.trial import TrialState
 
-        from bev360.study import FINISHED, fail_dead_local_trials
+        from bev360.study import FINISHED, reclaim_orphaned_trials, requeue_callback, tracked_running_trials
 
-        start, failures = time.monotonic(), 0
+        requeue = requeue_callback(self.max_retry)
+        start, failures, waiting = time.monotonic(), 0, False
         while True:
-            fail_dead_local_trials(study)
+            for number in reclaim_orphaned_trials(study, requeue):
+                log.warning(
+                    f"trial {number}: its worker died (lease free); queued again with the same parameters"
+                )
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                optuna.storages.fail_stale_trials(study)
+                optuna.storages.fail_stale_trials(study)  # heartbeats; the storage's callback re-queues
+            timed_out = self.timeout is not None and time.monotonic() - start >= self.timeout
             busy = len(study.get_trials(deepcopy=False, states=(*FINISHED, TrialState.RUNNING)))
             if busy >= self.n_trials:
-                return
-            if self.timeout is not None and time.monotonic() - start >= self.timeout:
+                # Nothing left to start: wait for the other workers' running trials, whose worker may yet die.
+                others = tracked_running_trials(study)
+                if not others or timed_out:
+                    return
+                if not waiting:
+                    log.info(f"waiting for {len(others)} running trial(s) of other workers")
+                    waiting = True
+                time.sleep(min(5.0, self.heartbeat_interval / 2))
+                continue
+            if timed_out:
                 log.info(
                     f"timeout of {self.timeout:.0f} s reached; rerun the same command to continue the study"
                 )
@@ -210,21 +289,30 @@ class OptunaSweeper(Sweeper):
             if failures >= self._failure_budget():
                 log.error(f"{failures} trials failed in this call (hydra.sweeper.max_failures); stopping")
                 return
-            outcome = self._run_one(study, space)
+            outcome = self._run_one(study, space, lease)
             if outcome == "surplus":
                 return
             failures += outcome == "fail"
 
-    def _run_one(self, study: Any, space: Any) -> str:
+    def _run_one(self, study: Any, space: Any, lease: Any) -> str:
         """Ask, launch and tell one trial; returns its outcome: complete, pruned, fail or surplus."""
         import optuna
-        from optuna.trial import TrialState
 
-        from bev360.record import METRICS_FILE, SCORE_FIELDS, read_record
-        from bev360.study import FINISHED, worker_tag
+        # The thread study.optimize runs; ask-and-tell has no public handle on it (null without heartbeats).
+        from optuna.storages._heartbeat import get_heartbeat_thread
+        from optuna.trial import TrialState
+        from submitit.core.utils import FailedJobError, UncompletedJobError
+
+        from bev360.record import METRICS_FILE, SCORE_FIELDS, RecordError, read_record
+        from bev360.study import FINISHED, LEASE_ATTR, worker_tag
         from bev360.study.pruning import active_trial
 
-        trial = study.ask()
+        with warnings.catch_warnings():
+            # We run the heartbeat thread ourselves, as Study.optimize would (below).
+            warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
+            trial = study.ask()
+        # First thing: another worker that sees this RUNNING trial must find the lease of its live worker.
+        study._storage.set_trial_system_attr(trial._trial_id, LEASE_ATTR, lease.attr())
         trial.set_user_attr("worker", worker_tag())
         ahead = [
             t
@@ -243,8 +331,19 @@ class OptunaSweeper(Sweeper):
         values = space.suggest(trial)
         overrides = [*space.fixed, *space.overrides(values)]
         try:
-            with active_trial(trial):
+            # The storage and the trial go into the environment too, for a job that runs in another process.
+            with (
+                active_trial(trial, storage=self._storage_url()),
+                get_heartbeat_thread(trial._trial_id, study._storage),
+            ):
                 ret = self.launcher.launch([overrides], initial_job_idx=trial.number)[0]
+        except (FailedJobError, UncompletedJobError) as err:
+            # A submitit job that ended without a result (killed, out of memory, its node lost, or an error
+            # outside the task): this trial failed, as one that raised; max_failures decides whether to go on.
+            trial.set_user_attr("error", _job_error(err)[:2000])
+            study.tell(trial, state=TrialState.FAIL)
+            log.error(f"trial {trial.number}: its job ended without a result, recorded FAIL: {err}")
+            return "fail"
         except BaseException as err:  # Ctrl-C (Lightning answers it with SystemExit) or a launcher fault
             trial.set_user_attr("error", f"interrupted ({type(err).__name__})")
             study.tell(trial, state=TrialState.FAIL)
@@ -267,15 +366,18 @@ class OptunaSweeper(Sweeper):
             trial.set_user_attr("error", f"{type(error).__name__}: {error}"[:2000])
             study.tell(trial, state=TrialState.FAIL)
             return "fail"
-        if run_dir is not None and (run_dir / METRICS_FILE).is_file():
-            try:
-                for key, val in (
-                    read_record(run_dir / METRICS_FILE).headline((*SCORE_FIELDS, "stage")).items()
-                ):
-                    trial.set_user_attr(key, val)
-            except ValueError as err:  # the run finished and returned its objective: keep the trial, say why
-                trial.set_user_attr("record_error", str(err)[:2000])
         assert value is not None  # checked with the error above
+        if run_dir is not None:
+            try:
+                headline = read_record(run_dir / METRICS_FILE).headline((*SCORE_FIELDS, "stage"))
+            except RecordError as err:  # the run finished and returned its objective: keep the trial, say why
+                trial.set_user_attr("record_error", str(err)[:2000])
+                log.warning(
+                    f"trial {trial.number} is complete ({float(value):.4g}), but its run record is unusable: {err}"
+                )
+            else:
+                for key, val in headline.items():
+                    trial.set_user_attr(key, val)
         study.tell(trial, float(value))
         return "complete"
 
@@ -286,6 +388,7 @@ class OptunaSweeper(Sweeper):
         study_dir.mkdir(parents=True, exist_ok=True)
         self._prepare_data()
         procs = []
+        url = self._storage_url()
         for index in range(self.workers):
             log_path = study_dir / f"worker_{index}.log"
             with open(log_path, "ab") as out:
@@ -295,7 +398,7 @@ class OptunaSweeper(Sweeper):
                         index,
                         log_path,
                         subprocess.Popen(
-                            cmd, stdout=out, stderr=subprocess.STDOUT, env=self._worker_env(index)
+                            cmd, stdout=out, stderr=subprocess.STDOUT, env=self._worker_env(index, url)
                         ),
                     )
                 )
@@ -315,10 +418,12 @@ class OptunaSweeper(Sweeper):
             )
         module = spec.name.removesuffix(".__main__")
         task = _override_list(self.config.hydra.overrides.task)
+        # The storage URL (which may hold a password) goes through the environment: argv is public (`ps`).
+        dropped = ("hydra.sweeper.workers=", "hydra.sweeper.worker=", "hydra.sweeper.storage=")
         hydra = [
             o
             for o in _override_list(self.config.hydra.overrides.hydra)
-            if not o.startswith(("hydra.sweeper.workers=", "hydra.sweeper.worker="))
+            if not o.lstrip("+~").startswith(dropped)
         ]
         return [
             sys.executable,
@@ -331,8 +436,11 @@ class OptunaSweeper(Sweeper):
             "hydra.sweeper.worker=true",
         ]
 
-    def _worker_env(self, index: int) -> dict[str, str]:
+    def _worker_env(self, index: int, storage: str) -> dict[str, str]:
+        from bev360.study.trials import STORAGE_ENV
+
         env = dict(os.environ)
+        env[STORAGE_ENV] = storage
         # Share the CPU instead of oversubscribing it K times over.
         env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // self.workers)))
         gpus = _cuda_device_count()
@@ -350,6 +458,19 @@ class OptunaSweeper(Sweeper):
         datamodule = instantiate(self.config.data)
         if hasattr(datamodule, "prepare_data"):
             datamodule.prepare_data()
+
+
+def _job_error(err: BaseException) -> str:
+    """submitit's error about a job as one line: what became of the job and where its log is.
+
+    submitit's text is a paragraph, a dashed rule and the job's output (``UncompletedJobError``) or traceback
+    (``FailedJobError``); the line keeps the paragraph and, of a traceback, its last line (the exception).
+    """
+    blocks = re.split(r"\n-{4,}\n", str(err))
+    line = " ".join(blocks[0].split())
+    if type(err).__name__ == "FailedJobError" and len(blocks) > 1 and blocks[1].strip():
+        line += " " + blocks[1].strip().splitlines()[-1].strip()
+    return f"{type(err).__name__}: {line}"
 
 
 def _cuda_device_count() -> int:

@@ -634,3 +634,29 @@ def test_deepcopy_keeps_working():
     c = copy.deepcopy(s)
     with torch.no_grad():
         torch.testing.assert_close(c._dense_embedding(), s._dense_embedding())
+
+
+def test_export_traces_the_embedding_and_leaves_the_cache_alone():
+    """torch.export under no_grad: the embedding table is computed in the graph, the eager cache is not touched."""
+    s = make_sampler()
+    randomize_bn(s)
+    s.eval()
+    feats = torch.randn(1, 128, *FEAT_HW)
+    with torch.no_grad():
+        expected = s(feats)
+        cached = s._embedding_cache
+        assert cached is not None
+        program = torch.export.export(s, (feats,))
+    assert s._embedding_cache is not None and s._embedding_cache[2] is cached[2]
+    with torch.no_grad():
+        got = program.module()(feats)
+        for key in ("seg", "center", "offset"):
+            torch.testing.assert_close(got[key], expected[key])
+        # The table is an op of the program, not a constant frozen from the cache: the program shares the
+        # parameters, so an in-place write to one shows in its output exactly as in an uncached forward.
+        s.embedding.mlp[4].bias.add_(1.0)
+        got = program.module()(feats)
+    changed = s(feats)  # grad enabled: the table is recomputed, no cache
+    assert not torch.allclose(changed["seg"], expected["seg"])
+    for key in ("seg", "center", "offset"):
+        torch.testing.assert_close(got[key], changed[key])

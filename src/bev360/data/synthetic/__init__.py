@@ -23,6 +23,9 @@ What a generated root holds, and the choices behind it:
   the real split (11510/16407 ≈ 0.70, #split-pickle-and-sensor-metadata); ``metadata/os1.json`` and
   ``md5sums.txt`` complete it.
 
+``render_equirect(scene)`` / ``equirect_frame(seed, index)`` ray-cast the same scenes as 2:1 equirectangular
+panoramas (:mod:`bev360.geometry.equirect`), for ``predict input_format=equirect``; a generated root holds none.
+
 Frames are independent given ``(seed, index)``: the per-frame generator is ``np.random.default_rng([seed,
 index])``, so any number of workers writes the same bytes and an interrupted run resumes by rendering only
 the frames whose files are missing. Files are written to a temporary name and renamed into place, so a
@@ -38,7 +41,7 @@ from bev360.data.synthetic.lidar import (
     lidar_rays,
     render_lidar,
 )
-from bev360.data.synthetic.render import render_frame
+from bev360.data.synthetic.render import EQUIRECT_SIZE, equirect_frame, render_equirect, render_frame
 from bev360.data.synthetic.sampling import MAX_VEHICLE_RANGE_M, frame_scene, sample_scene
 from bev360.data.synthetic.scene import Part, Road, Scene, SceneObject, make_vehicle
 from bev360.data.synthetic.writer import (
@@ -67,6 +70,9 @@ __all__ = [
     "sample_scene",
     "frame_scene",
     "render_frame",
+    "render_equirect",
+    "equirect_frame",
+    "EQUIRECT_SIZE",
     "render_lidar",
     "lidar_rays",
     "generate",

@@ -2,6 +2,8 @@
 
 The same hit and shading code serves the LiDAR (:mod:`bev360.data.synthetic.lidar`); the camera adds
 exposure, white balance, vignetting, blur and sensor noise, and keeps the black area outside the lenses.
+:func:`render_equirect` casts the same scene from the same centre through the pixels of a 2:1
+equirectangular panorama (:mod:`bev360.geometry.equirect`), the input of ``predict input_format=equirect``.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ import cv2
 import numpy as np
 import torch
 
+from bev360.data.synthetic.sampling import frame_scene
 from bev360.data.synthetic.scene import GLASS, Part, Scene
 from bev360.geometry.camera import REFERENCE_IMAGE_SIZE, DualFisheyeCamera
+from bev360.geometry.equirect import equirect_directions
 
-__all__ = ["RayBundle", "Hits", "cast", "shade", "render_frame"]
+__all__ = ["RayBundle", "Hits", "cast", "shade", "render_frame", "render_equirect", "equirect_frame"]
 
 _TILE = 16  # pixels per side of a culling tile in the image
 _EPS = 1e-4
@@ -386,3 +390,73 @@ def render_frame(
     inst = np.zeros(h * w, dtype=np.int32)
     inst[bundle.order] = hits.inst
     return rgb, inst.reshape(h, w)
+
+
+# ------------------------------------------------------------------------------------------ equirect camera
+#: Panorama size of :func:`equirect_frame` (H, W): 0.35° per pixel, finer than the reference frame's lenses.
+EQUIRECT_SIZE = (512, 1024)
+# Kept apart from the camera-ray cache, so rendering panoramas never evicts the frames' rays (and back).
+_EQUIRECT_CACHE: dict[tuple[int, int], RayBundle] = {}
+
+
+def _equirect_bundle(image_size: tuple[int, int]) -> RayBundle:
+    """Rays through every pixel centre of an (H, W) panorama, sorted into culling tiles."""
+    if image_size not in _EQUIRECT_CACHE:
+        h, w = image_size
+        rays = equirect_directions((h, w)).reshape(-1, 3)
+        pos = np.arange(h * w, dtype=np.int64)
+        tiles_per_row = (w + _TILE - 1) // _TILE
+        tile = (pos // w // _TILE) * tiles_per_row + (pos % w) // _TILE
+        _EQUIRECT_CACHE.clear()  # one panorama size at a time is all a job needs
+        _EQUIRECT_CACHE[image_size] = RayBundle.build(rays, pos, tile)
+    return _EQUIRECT_CACHE[image_size]
+
+
+def render_equirect(
+    scene: Scene, image_size: tuple[int, int] = EQUIRECT_SIZE
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-cast one 2:1 equirectangular panorama of ``scene``: (RGB uint8 (H, W, 3), instance map int32 (H, W)).
+
+    The rays leave the camera centre of :func:`render_frame` (the LiDAR origin) through the pixel centres of
+    the panorama convention of :mod:`bev360.geometry.equirect` (centre column forward, right = towards −y).
+    Hits, shading, exposure, white balance, blur (``scene.blur_sigma`` panorama pixels) and sensor noise
+    (``scene.noise_sigma``, drawn from ``scene.noise_seed`` for this image shape) are the frame's; a panorama
+    has no vignetting and no black area outside lens circles. Instance ids are those of :func:`render_frame`.
+    """
+    h, w = int(image_size[0]), int(image_size[1])
+    if w != 2 * h or h < 16:
+        raise ValueError(
+            f"image_size must be (H, 2H) with H >= 16, like (512, 1024); got {tuple(image_size)}"
+        )
+    bundle = _equirect_bundle((h, w))
+    hits = cast(scene, bundle)
+    colour = shade(scene, bundle, hits)
+    colour *= scene.exposure * np.asarray(scene.white_balance, np.float32)
+    img: np.ndarray = np.zeros((h * w, 3), dtype=np.float32)
+    img[bundle.order] = colour
+    img = img.reshape(h, w, 3)
+    if scene.blur_sigma > 0:
+        # Wrap the seam: the left and right edges are neighbours on the sphere.
+        pad = int(math.ceil(4 * scene.blur_sigma))
+        wide = np.concatenate((img[:, -pad:], img, img[:, :pad]), axis=1)
+        img = cv2.GaussianBlur(wide, (0, 0), scene.blur_sigma)[:, pad : pad + w]
+    noise_rng = np.random.default_rng(scene.noise_seed)
+    img += noise_rng.standard_normal(img.shape, dtype=np.float32) * np.float32(scene.noise_sigma / 255.0)
+    rgb = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    inst = np.zeros(h * w, dtype=np.int32)
+    inst[bundle.order] = hits.inst
+    return rgb, inst.reshape(h, w)
+
+
+def equirect_frame(seed: int, index: int, image_size: tuple[int, int] = EQUIRECT_SIZE) -> np.ndarray:
+    """RGB uint8 (H, W, 3) panorama of frame ``index`` of the synthetic set generated with ``seed``.
+
+    The scene is the one ``synthetic.generate(..., seed=seed)`` writes as frame ``index``
+    (:func:`~bev360.data.synthetic.sampling.frame_scene`), so its labels are that frame's label file.
+    """
+    if int(seed) < 0 or int(index) < 0:
+        raise ValueError(
+            f"seed and index must be >= 0 (a frame of a generated set), got seed={seed}, index={index}"
+        )
+    rgb, _ = render_equirect(frame_scene(int(seed), int(index)), image_size)
+    return rgb

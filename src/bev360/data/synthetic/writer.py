@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -30,7 +31,7 @@ from bev360.data import layout
 from bev360.data.errors import DatasetLayoutError
 from bev360.data.images import raw_to_upright, upright_to_raw
 from bev360.data.synthetic.lidar import render_lidar
-from bev360.data.synthetic.render import render_frame
+from bev360.data.synthetic.render import equirect_frame, render_frame
 from bev360.data.synthetic.sampling import frame_scene
 from bev360.data.synthetic.scene import Scene
 from bev360.geometry.camera import REFERENCE_IMAGE_SIZE
@@ -313,3 +314,51 @@ def read_back_upright(root: str | Path, index: int) -> np.ndarray:
     """Upright RGB frame of ``index`` as stored (raw PNG → ``raw_to_upright``), for checks and viewers."""
     tree = layout.Layout(Path(root))
     return raw_to_upright(layout.read_image(tree.image_path(layout.stem(index))))
+
+
+def write_equirect(
+    root: str | Path,
+    seed: int = 0,
+    height: int = 512,
+    out: str | Path | None = None,
+    frames: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Ray-cast 2:1 equirectangular panoramas (``height`` × 2·``height``) of a generated set's frames.
+
+    Each frame ``<stem>`` of ``root`` is rendered again from ``(seed, index)`` with the panorama camera
+    (:func:`~bev360.data.synthetic.render.render_equirect`) and written as ``out/<stem>.png`` (default
+    ``root/equirect``), atomically; frames whose panorama exists are skipped, so an interrupted run resumes. The
+    set must have been generated with ``seed``: frame 0's label file is compared with the one that seed gives,
+    and a mismatch is refused (the panoramas would show other scenes than the labels).
+    """
+    tree = layout.Layout(Path(root))
+    stems = tree.list_stems("complete")
+    if not stems:
+        raise DatasetLayoutError(
+            f"{tree.data_dir('image')} holds no frames; generate the set first with `python -m bev360.data synth`",
+            root,
+            hint=False,
+        )
+    with tempfile.TemporaryDirectory() as tmp:
+        expected = Path(tmp) / "labels.txt"
+        layout.write_labels(expected, frame_scene(seed, int(stems[0])).labels())
+        stored = tree.label_path(stems[0])
+        if not stored.is_file() or stored.read_bytes() != expected.read_bytes():
+            raise ValueError(
+                f"{stored} is not the label file seed {seed} gives for frame {stems[0]}: {root} was generated "
+                "with another seed (pass the one `synth --seed` used) or is not a synthetic set"
+            )
+    folder = Path(out) if out is not None else tree.root / "equirect"
+    todo = [
+        s
+        for s in stems[: frames if frames is not None else len(stems)]
+        if not (folder / f"{s}.png").is_file()
+    ]
+    with _frame_progress(progress) as bar:
+        task = bar.add_task("panoramas", total=len(todo))
+        for s in todo:
+            pano = equirect_frame(seed, int(s), (int(height), 2 * int(height)))
+            _atomic(folder / f"{s}.png", layout.write_image, pano)
+            bar.advance(task)
+    return folder

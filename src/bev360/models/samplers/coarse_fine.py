@@ -414,9 +414,14 @@ class CoarseFineSampler(nn.Module):
         The cache key (``_embedding_key``) sees optimizer steps, in-place writes, replaced tensors, device, dtype
         and autocast changes, without a device→host read. An in-place write through ``.data`` (which has its own
         version counter) is invisible to it: call ``eval()`` after one, as ``train()``/``eval()`` drop the cache.
+
+        Under ``torch.export`` / ``torch.onnx.export`` / ``torch.compile`` tracing
+        (``torch.compiler.is_compiling()``) the table is computed in the graph and the cache is neither read nor
+        written: the key reads storage addresses and version counters, which traced (fake) tensors do not have,
+        and a cached table would be baked into the exported program as a constant.
         """
         assert self.embedding is not None
-        if self.training or torch.is_grad_enabled():
+        if self.training or torch.is_grad_enabled() or torch.compiler.is_compiling():
             return self.embedding(self.embed_coords)
         key = self._embedding_key()
         cache = self._embedding_cache

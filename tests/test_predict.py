@@ -1,0 +1,555 @@
+"""bev360.predict: a trained model on one's own frames (images, folders, videos; raw or equirect), its outputs,
+resume, and every bad input it handles."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hydra.core.global_hydra import GlobalHydra
+
+from bev360.data import layout
+from bev360.data.dataset import Dur360BEVDataset
+from bev360.data.frames import EmptyInputError, FrameShapeError, InputError
+from bev360.inference import load_model
+from bev360.lit_module import CONFIG_KEY
+from bev360.predict import SUMMARY_FILE, VIDEO_FILE, missing_options, predict
+from bev360.registry import UnregisteredTargetError
+from helpers.ci import REPO, marker_node
+from helpers.config import TINY_IMAGE, compose_config
+
+#: Frames of the tiny set the tests predict (its first four, all in the training split).
+FRAMES = 4
+#: Size of the test panoramas (2:1, a few times the 64 × 128 frames' angular density).
+PANO = (128, 256)
+#: Least pooled IoU of the thresholded raw and equirect maps of the 4 frames. Measured 0.908 with
+#: ``confident_run``'s model (0.89 from 512 × 1024 panoramas; 0.87-0.89 after 90-120 steps or with the default
+#: neck and decoder): the remaining gap is what differs between the two inputs, not the remap (a stored frame
+#: remapped to a panorama and back agrees at 0.94-0.97). The stored 64 × 128 frames are ray-cast at that size
+#: with vignetting (up to 35 % at the lens edge), per-pixel noise (1-4 grey levels) and a blur of 0.45-0.8
+#: frame pixels (1.4-2.5°); a panorama has no vignetting, and its noise and blur are per panorama pixel,
+#: averaged down to the network size. A model trained on 6 frames keys on those frames' own pixels.
+AGREEMENT_IOU = 0.85
+#: Frame rate of the test video.
+FPS = 5.0
+
+PredictFn = Callable[..., tuple[dict[str, Any], dict[str, Any]]]
+
+
+@pytest.fixture(scope="module")
+def ckpt(trained_run: dict[str, Any]) -> Path:
+    path = trained_run["output_dir"] / "checkpoints" / "last.ckpt"
+    assert path.is_file()
+    return path
+
+
+@pytest.fixture(scope="module")
+def raw_frames(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder with the tiny set's first 4 stored (raw dual-fisheye) frames."""
+    folder = tmp_path_factory.mktemp("raw_frames")
+    for path in sorted((tiny_dataset / "image" / "data").glob("*.png"))[:FRAMES]:
+        shutil.copy(path, folder / path.name)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def panoramas(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Equirect panoramas of the same 4 scenes (the tiny set is generated with seed 0), named by the frame stems."""
+    from bev360.data.synthetic import equirect_frame
+
+    folder = tmp_path_factory.mktemp("panoramas")
+    for i in range(FRAMES):
+        layout.write_image(folder / f"{layout.stem(i)}.png", equirect_frame(seed=0, index=i, image_size=PANO))
+    return folder
+
+
+@pytest.fixture
+def run_predict(ckpt: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[PredictFn]:
+    """run_predict(input, out=None, *overrides) → predict() in-process, from a working dir that must stay empty."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+
+    def _run(input: Path, *overrides: str, out: Path | None = None, ckpt_path: Path | None = None) -> Any:
+        out = out or tmp_path / "out"
+        cfg = compose_config(
+            "predict",
+            [f"ckpt_path={ckpt_path or ckpt}", f"input={input}", f"out={out}", "progress=false", *overrides],
+        )
+        return predict(cfg)
+
+    yield _run
+    GlobalHydra.instance().clear()
+    assert not any(cwd.iterdir()), f"predict wrote into the working dir: {sorted(cwd.iterdir())}"
+
+
+def seg_of(out: Path, stem: str) -> np.ndarray:
+    with np.load(out / f"{stem}.npz") as data:
+        return data["seg"]
+
+
+def stems(n: int = FRAMES) -> list[str]:
+    return [layout.stem(i) for i in range(n)]
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float = FPS) -> Path:
+    """An mp4v video of RGB frames."""
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(np.ascontiguousarray(frame[..., ::-1]))
+    writer.release()
+    return path
+
+
+def video_frames(path: Path) -> tuple[int, float, tuple[int, int]]:
+    """(frames decoded, fps, (width, height)) of a video."""
+    cap = cv2.VideoCapture(str(path))
+    n, size = 0, (0, 0)
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        n, size = n + 1, (frame.shape[1], frame.shape[0])
+    fps = float(cap.get(cv2.CAP_PROP_FPS))
+    cap.release()
+    return n, fps, size
+
+
+# ---------------------------------------------------------------------------------------------- outputs
+def test_predict_over_a_folder_of_raw_frames(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    summary, objects = run_predict(raw_frames)
+    out = tmp_path / "out"
+    names = {p.name for p in out.iterdir()}
+    assert names == {f"{s}.{ext}" for s in stems() for ext in ("npz", "png")} | {SUMMARY_FILE}
+    grid = objects["model"].grid
+    assert grid.shape == (40, 40)
+    pictures = set()
+    for stem in stems():
+        with np.load(out / f"{stem}.npz") as data:
+            assert data["seg"].dtype == np.float32 and data["seg"].shape == (40, 40)
+            assert 0.0 <= data["seg"].min() and data["seg"].max() <= 1.0
+            assert data["center"].shape == (40, 40) and data["offset"].shape == (2, 40, 40)
+            assert data["mask"].dtype == bool and data["mask"].shape == (40, 40)
+            assert (int(data["rows"]), int(data["cols"]), float(data["resolution"])) == (40, 40, 2.5)
+            np.testing.assert_array_equal(data["extent"], [-50.0, 50.0, -50.0, 50.0])
+            assert float(data["threshold"]) == 0.5 and str(data["stem"]) == stem
+            assert str(data["source"]) == str(raw_frames / f"{stem}.png")
+        picture = cv2.imread(str(out / f"{stem}.png"))
+        assert picture is not None
+        pictures.add(picture.shape)
+    assert len(pictures) == 1  # one size for every frame
+    on_disk = json.loads((out / SUMMARY_FILE).read_text())
+    assert on_disk == summary
+    assert summary["status"] == "done" and summary["written"] == summary["frames"] == FRAMES
+    assert summary["skipped"] == 0 and summary["already_done"] == 0 and summary["video"] is None
+    assert summary["image_size"] == list(TINY_IMAGE) and summary["precision"] == "32-true"
+
+
+def test_predict_on_dataset_frames_equals_the_network_eval_runs(
+    run_predict: PredictFn, raw_frames: Path, ckpt: Path, tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """The npz of a stored frame is sigmoid(seg) of the network on the dataset's own item of that frame, both for
+    ``load_model``'s network and for the one ``bev360.eval.evaluate`` rebuilds."""
+    from bev360.eval import evaluate
+
+    run_predict(raw_frames, "batch_size=3")  # two batches, the last one short
+    out = tmp_path / "out"
+    model = load_model(ckpt)
+    dataset = Dur360BEVDataset(tiny_dataset, split="all", image_size=TINY_IMAGE, grid=model.grid)
+    items = [dataset[i] for i in range(FRAMES)]
+    assert [item["stem"] for item in items] == stems()
+    images = torch.stack([item["image"] for item in items])
+    predicted = np.stack([seg_of(out, s) for s in stems()])
+
+    with torch.no_grad():
+        direct = torch.sigmoid(model.net(images)["seg"])[:, 0].numpy()
+    assert np.abs(predicted - direct).max() <= 1e-5
+
+    eval_cfg = compose_config(
+        "eval",
+        [
+            f"ckpt_path={ckpt}",
+            f"paths.output_dir={tmp_path / 'eval'}",
+            f"paths.log_dir={tmp_path / 'logs'}",
+            "trainer.enable_progress_bar=false",
+        ],
+    )
+    _, objects = evaluate(eval_cfg)
+    eval_net = objects["model"].net.eval()
+    assert not eval_net.rand_flip
+    with torch.no_grad():
+        evaluated = torch.sigmoid(eval_net(images)["seg"])[:, 0].numpy()
+    assert np.abs(predicted - evaluated).max() <= 1e-5
+    # not a constant map: the frames differ, so do their predictions
+    assert np.abs(predicted[0] - predicted[1]).max() > 1e-3
+
+
+def test_predict_over_a_video(run_predict: PredictFn, raw_frames: Path, tmp_path: Path) -> None:
+    frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
+    video = write_video(tmp_path / "drive.mp4", frames)
+    summary, _ = run_predict(video, "batch_size=3")
+    out = tmp_path / "out"
+    video_stems = [f"drive_{i:06d}" for i in range(FRAMES)]
+    assert sorted(p.stem for p in out.glob("*.npz")) == video_stems
+    assert sorted(p.stem for p in out.glob("*.png")) == video_stems
+    n, fps, size = video_frames(out / VIDEO_FILE)
+    picture = cv2.imread(str(out / f"{video_stems[0]}.png"))
+    assert n == FRAMES and fps == pytest.approx(FPS) and size == (picture.shape[1], picture.shape[0])
+    assert summary["video"] == str(out / VIDEO_FILE) and summary["fps"] == pytest.approx(FPS)
+    assert summary["written"] == FRAMES and summary["input"] == str(video)
+    assert not list(out.glob(".*"))  # no temporary file left
+
+
+def test_predict_over_a_video_with_stride_limit_and_frame_rate(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
+    video = write_video(tmp_path / "drive.mp4", frames + frames)  # 8 frames
+    summary, _ = run_predict(video, "stride=3", "limit=2", "video.fps=2.5", "png=false")
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.glob("*.npz")) == ["drive_000000.npz", "drive_000003.npz"]
+    assert not list(out.glob("*.png"))
+    n, fps, _ = video_frames(out / VIDEO_FILE)
+    assert n == 2 and fps == pytest.approx(2.5) and summary["written"] == 2
+
+
+def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
+    run_predict: PredictFn,
+    raw_frames: Path,
+    panoramas: Path,
+    tmp_path: Path,
+    tiny_dataset: Path,
+    confident_run: dict[str, Any],
+) -> None:
+    """Equirect panoramas of the same scenes give what the raw frames give, at the network input and at its output.
+
+    The input: the upright frame predict makes from each panorama is close to the dataset's stored frame of
+    that scene inside the lens circles (the frames carry vignetting and sensor noise, the panoramas other noise),
+    much closer than to the other frames. The output, with ``confident_run``'s model: the masks thresholded at
+    0.5 (neither empty nor everything) from the panoramas and from the raw frames overlap with a pooled IoU of
+    at least ``AGREEMENT_IOU`` over the 4 frames, and clearly more than with the maps of other frames, or the
+    panorama maps turned upside down or mirrored.
+    """
+    from bev360.data.frames import PredictFrames
+    from bev360.geometry import equirect_remap
+
+    ckpt = confident_run["ckpt"]
+    run_predict(raw_frames, out=tmp_path / "raw", ckpt_path=ckpt)
+    summary, objects = run_predict(
+        panoramas, "input_format=equirect", out=tmp_path / "equirect", ckpt_path=ckpt
+    )
+    assert summary["written"] == FRAMES and summary["input_format"] == "equirect"
+
+    model = objects["model"]
+    frames = PredictFrames(
+        sorted(panoramas.glob("*.png")), "equirect", model.image_size, model.camera, display=False
+    )
+    dataset = Dur360BEVDataset(tiny_dataset, split="all", image_size=TINY_IMAGE, grid=model.grid)
+    _, _, inside = equirect_remap(model.camera, model.image_size, PANO)
+    remapped = [frames[i]["image"].numpy() for i in range(FRAMES)]
+    stored = [dataset[i]["image"].numpy() for i in range(FRAMES)]
+    for i in range(FRAMES):
+        mad = [float(np.abs(remapped[i] - stored[j])[:, inside].mean()) for j in range(FRAMES)]
+        assert mad[i] * 2 < min(m for j, m in enumerate(mad) if j != i), (i, mad)
+
+    raw = np.stack([seg_of(tmp_path / "raw", s) for s in stems()])
+    pano = np.stack([seg_of(tmp_path / "equirect", s) for s in stems()])
+    threshold = 0.5
+    for maps in (raw, pano):
+        share = (maps > threshold).mean(axis=(1, 2))
+        assert (share > 0).all() and (share < 0.5).all(), share  # every mask holds cells, none is everything
+    matched = thresholded_iou(raw, pano, threshold)
+    others = [thresholded_iou(raw, np.roll(pano, k, axis=0), threshold) for k in range(1, FRAMES)]
+    others += [
+        thresholded_iou(raw, pano[:, ::-1], threshold),
+        thresholded_iou(raw, pano[:, :, ::-1], threshold),
+    ]
+    print(f"raw vs equirect: pooled IoU {matched:.3f} at {threshold}; other pairings {np.round(others, 3)}")
+    assert matched >= AGREEMENT_IOU, (matched, others)
+    assert matched > max(others) + 0.2, (matched, others)
+
+
+def thresholded_iou(raw: np.ndarray, other: np.ndarray, threshold: float) -> float:
+    """IoU of the cells above ``threshold`` in two stacks of maps."""
+    a, b = raw > threshold, other > threshold
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_an_equirect_input_averages_the_panorama_over_each_network_pixel() -> None:
+    """A fine-grained panorama (independent random pixels, 2048 × 1024) becomes a smooth network input: predict
+    remaps it to the camera's full frame and shrinks that by area averaging, as a recorded frame is, so each
+    64 × 128 input pixel is the mean of hundreds of panorama pixels. One bilinear sample per input pixel (the
+    panorama remapped straight at the network size) keeps the panorama's pixel-to-pixel spread instead."""
+    from bev360.data.frames import to_network_input
+    from bev360.geometry import DualFisheyeCamera, equirect_remap, equirect_to_upright
+
+    camera = DualFisheyeCamera()  # its frame: 640 × 1280
+    pano = np.random.default_rng(0).integers(0, 256, (1024, 2048, 3), dtype=np.uint8)
+    image = to_network_input(pano, "equirect", TINY_IMAGE, camera).numpy()
+    assert image.shape == (3, *TINY_IMAGE) and image.dtype == np.float32
+    _, _, inside = equirect_remap(camera, TINY_IMAGE, pano.shape[:2])
+    core = cv2.erode(inside.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # off the lens edges
+    spread = float(image[:, core].std())
+    direct = equirect_to_upright(pano, camera, TINY_IMAGE)[core] / 255.0
+    assert float(np.abs(image[:, core].mean() - 0.5)) < 0.01  # the panorama's mean grey
+    assert spread < 0.05 and float(direct.std()) > 4 * spread, (spread, float(direct.std()))
+
+
+@pytest.mark.parametrize(
+    ("camera_size", "image_size", "expected"),
+    [
+        ((640, 1280), (64, 128), (640, 1280)),
+        ((640, 1280), (640, 1280), (640, 1280)),
+        ((32, 64), (64, 128), (64, 128)),
+    ],
+)
+def test_a_panorama_is_remapped_at_the_camera_frame_size_never_below_the_network_size(
+    camera_size: tuple[int, int], image_size: tuple[int, int], expected: tuple[int, int]
+) -> None:
+    from bev360.data.frames import equirect_frame_size, to_network_input
+    from bev360.geometry import DualFisheyeCamera
+
+    camera = DualFisheyeCamera(image_size=camera_size)
+    assert equirect_frame_size(camera, image_size) == expected
+    pano = np.full((128, 256, 3), 200, np.uint8)
+    image = to_network_input(pano, "equirect", image_size, camera)
+    assert tuple(image.shape) == (3, *image_size)
+    assert float(image.max()) == pytest.approx(200 / 255)  # inside the lenses: the panorama's grey
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def test_rerun_predicts_only_missing_frames_and_removes_stale_temporaries(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    run_predict(raw_frames)
+    first, second = stems()[:2]
+    (out / f"{first}.npz").unlink()  # a frame a killed job had not finished
+    (out / f"{first}.png").write_bytes(b"half a picture")  # its picture was cut short
+    dead = _dead_pid()
+    stale = out / f".{first}.npz.{dead}.partial.npz"
+    stale.write_bytes(b"partial")
+    kept = {s: ((out / f"{s}.npz").read_bytes(), (out / f"{s}.npz").stat().st_mtime_ns) for s in stems()[1:]}
+
+    summary, _ = run_predict(raw_frames)
+    assert summary["written"] == 1 and summary["already_done"] == FRAMES - 1 and summary["frames"] == FRAMES
+    assert not stale.exists()
+    assert cv2.imread(str(out / f"{first}.png")) is not None  # redone whole
+    for s, (data, mtime) in kept.items():
+        assert (out / f"{s}.npz").read_bytes() == data and (out / f"{s}.npz").stat().st_mtime_ns == mtime
+
+    summary, _ = run_predict(raw_frames, "overwrite=true")
+    assert summary["written"] == FRAMES and summary["already_done"] == 0
+    assert (out / f"{second}.npz").stat().st_mtime_ns != kept[second][1]
+
+
+def test_rerun_of_a_video_rebuilds_its_video_from_all_frames(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
+    video = write_video(tmp_path / "drive.mp4", frames)
+    out = tmp_path / "out"
+    run_predict(video)
+    (out / "drive_000002.npz").unlink()
+    (out / VIDEO_FILE).unlink()
+    summary, _ = run_predict(video)
+    assert summary["written"] == 1 and summary["already_done"] == FRAMES - 1
+    assert video_frames(out / VIDEO_FILE)[0] == FRAMES
+
+
+def test_a_job_failing_mid_write_leaves_no_half_file(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The disk fills while the second frame's npz is written: that npz does not appear, no temporary is left,
+    the summary says the job failed after one frame, and the unfinished video is dropped."""
+    frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
+    video = write_video(tmp_path / "drive.mp4", frames)
+    savez = np.savez_compressed
+    calls = []
+
+    def full_disk(file: Any, **arrays: Any) -> None:
+        calls.append(1)
+        if len(calls) == 2:
+            file.write(b"PK\x03\x04 half an archive")
+            raise OSError(28, "No space left on device")
+        savez(file, **arrays)
+
+    monkeypatch.setattr(np, "savez_compressed", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        run_predict(video, "batch_size=1")
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.glob("*.npz")) == ["drive_000000.npz"]
+    assert not list(out.glob(".*")) and not (out / VIDEO_FILE).exists()
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    assert summary["status"] == "failed" and summary["written"] == 1
+
+
+def _dead_pid() -> int:
+    """A process id no process has now."""
+    pid = 4_000_000
+    while True:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return pid
+        except PermissionError:
+            pass
+        pid += 1
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+def test_an_unreadable_image_is_skipped_with_a_warning(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    folder = tmp_path / "frames"
+    shutil.copytree(raw_frames, folder)
+    broken = folder / "0000000001.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n cut short")
+    (folder / "notes.txt").write_text("not an image")
+    with caplog.at_level(logging.WARNING):
+        summary, _ = run_predict(folder)
+    assert any(str(broken) in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
+    assert summary["written"] == FRAMES - 1 and summary["skipped"] == 1
+    assert summary["skipped_files"] == [{"file": str(broken), "reason": "OpenCV cannot decode it"}]
+    out = tmp_path / "out"
+    assert sorted(p.stem for p in out.glob("*.npz")) == [s for s in stems() if s != broken.stem]
+
+
+def test_an_input_with_no_readable_frame_fails_after_counting_it(
+    run_predict: PredictFn, tmp_path: Path
+) -> None:
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    (folder / "a.png").write_bytes(b"")
+    with pytest.raises(
+        EmptyInputError, match=rf"input={folder}: no frame could be read \(1 file\(s\) skipped"
+    ):
+        run_predict(folder)
+    summary = json.loads((tmp_path / "out" / SUMMARY_FILE).read_text())
+    assert summary["skipped"] == 1 and summary["frames"] == 0
+
+
+@pytest.mark.parametrize("case", ["missing", "empty_folder", "no_images", "empty_video", "not_a_video"])
+def test_an_empty_input_is_an_error_naming_it(run_predict: PredictFn, tmp_path: Path, case: str) -> None:
+    path = tmp_path / "input"
+    expected: tuple[type[Exception], str]
+    if case == "missing":
+        expected = (FileNotFoundError, "no such file or folder")
+    elif case == "empty_folder":
+        path.mkdir()
+        expected = (EmptyInputError, "holds no image file \\(it is empty\\)")
+    elif case == "no_images":
+        path.mkdir()
+        (path / "readme.txt").write_text("hello")
+        expected = (EmptyInputError, "holds no image file \\(it holds 1 other file")
+    elif case == "empty_video":
+        path = tmp_path / "empty.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), FPS, (128, 64))
+        writer.release()  # a container that opens, without a frame
+        expected = (EmptyInputError, "the video has no frame OpenCV can read")
+    else:
+        path = tmp_path / "clip.mp4"
+        path.write_bytes(b"no video in here")
+        expected = (EmptyInputError, "OpenCV cannot open it as a video")
+    with pytest.raises(expected[0], match=expected[1]) as err:
+        run_predict(path)
+    assert str(path) in str(err.value)
+    assert not (tmp_path / "out").exists()  # refused before any output
+
+
+@pytest.mark.parametrize(
+    ("input_format", "size"),
+    [("dual_fisheye", (100, 100)), ("dual_fisheye", (129, 64)), ("equirect", (96, 128))],
+)
+def test_a_frame_of_the_wrong_aspect_ratio_is_an_error_naming_it_and_the_layouts(
+    run_predict: PredictFn, tmp_path: Path, input_format: str, size: tuple[int, int]
+) -> None:
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    w, h = size
+    bad = folder / "square.png"
+    layout.write_image(bad, np.full((h, w, 3), 128, np.uint8))
+    with pytest.raises(FrameShapeError) as err:
+        run_predict(folder, f"input_format={input_format}")
+    text = str(err.value)
+    assert str(bad) in text and f"{w} × {h} (W × H)" in text
+    assert "1280 × 640" in text and "2048 × 1024" in text and f"input_format={input_format}" in text
+
+
+def test_a_video_of_the_wrong_aspect_ratio_is_refused_before_any_output(
+    run_predict: PredictFn, tmp_path: Path
+) -> None:
+    video = write_video(tmp_path / "square.mp4", [np.zeros((96, 96, 3), np.uint8)] * 2)
+    with pytest.raises(FrameShapeError, match=r"square.mp4: the frame is 96 × 96"):
+        run_predict(video)
+    assert not list((tmp_path / "out").glob("*.npz"))
+
+
+def test_two_images_with_one_stem_are_refused(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "frames"
+    shutil.copytree(raw_frames, folder)
+    frame = layout.read_image(folder / "0000000000.png")
+    cv2.imwrite(str(folder / "0000000000.jpg"), frame[..., ::-1])
+    with pytest.raises(InputError, match="0000000000.jpg and 0000000000.png have the same stem"):
+        run_predict(folder)
+
+
+def test_bad_options_are_refused_naming_each(run_predict: PredictFn, raw_frames: Path) -> None:
+    with pytest.raises(ValueError) as err:
+        run_predict(
+            raw_frames, "device=tpu", "threshold=1.5", "batch_size=0", "stride=0", "input_format=cubemap"
+        )
+    text = str(err.value)
+    for key in ("device=tpu", "threshold=1.5", "batch_size=0", "stride=0", "input_format=cubemap"):
+        assert key in text
+
+
+def test_the_command_line_names_missing_required_options() -> None:
+    assert missing_options(["predict", "ckpt_path=a", "input=b"]) == ["out"]
+    assert missing_options(["predict", "ckpt_path=a", "input=b", "out=c"]) == []
+    assert missing_options(["predict", "--help"]) == []
+
+
+# ---------------------------------------------------------------------------------------------- files are data
+def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
+    ckpt: Path, raw_frames: Path, tmp_path: Path
+) -> None:
+    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=True)
+    marker = tmp_path / "called"
+    checkpoint[CONFIG_KEY]["model"]["loss"] = marker_node("builtins.open", marker)
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(checkpoint, crafted)
+    out, cwd = tmp_path / "out", tmp_path / "cwd"
+    cwd.mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.predict", f"ckpt_path={crafted}", f"input={raw_frames}", f"out={out}"],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode != 0
+    assert "UnregisteredTargetError" in proc.stderr and "model.loss._target_ = 'builtins.open'" in proc.stderr
+    assert not marker.exists()
+    assert not [p for p in out.rglob("*") if p.suffix in (".npz", ".png", ".mp4", ".json")]
+    assert not any(cwd.iterdir())
+    with pytest.raises(UnregisteredTargetError):
+        load_model(crafted)
