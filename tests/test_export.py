@@ -230,10 +230,11 @@ def test_crafted_checkpoint_is_refused_with_nothing_written(dense_ckpt: Path, tm
         text=True,
         timeout=300,
     )
-    assert proc.returncode != 0
+    assert proc.returncode == 2, proc.stderr
     assert (
-        "UnregisteredTargetError" in proc.stderr
+        "error: UnregisteredTargetError" in proc.stderr
         and "model.backbone._target_ = 'builtins.open'" in proc.stderr
+        and "Traceback" not in proc.stderr
     )
     assert not marker.exists() and not (tmp_path / "out").exists() and list(cwd.iterdir()) == []
 

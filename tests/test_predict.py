@@ -33,14 +33,13 @@ from helpers.config import TINY_IMAGE, compose_config
 FRAMES = 4
 #: Size of the test panoramas (2:1, a few times the 64 × 128 frames' angular density).
 PANO = (128, 256)
-#: Least pooled IoU of the thresholded raw and equirect maps of the 4 frames. Measured 0.908 with
-#: ``confident_run``'s model (0.89 from 512 × 1024 panoramas; 0.87-0.89 after 90-120 steps or with the default
-#: neck and decoder): the remaining gap is what differs between the two inputs, not the remap (a stored frame
-#: remapped to a panorama and back agrees at 0.94-0.97). The stored 64 × 128 frames are ray-cast at that size
-#: with vignetting (up to 35 % at the lens edge), per-pixel noise (1-4 grey levels) and a blur of 0.45-0.8
-#: frame pixels (1.4-2.5°); a panorama has no vignetting, and its noise and blur are per panorama pixel,
+#: Least pooled IoU of the thresholded raw and equirect maps of the 4 frames (the issue's bar). Measured with
+#: ``confident_run``'s model on a 2-core AMD EPYC: 0.938 and 0.943 in two runs (per frame 0.84-0.98) from
+#: panoramas stitched with the lens vignetting, 0.91 from flat-field ones
+#: (per frame 0.88-1.0). The stored 64 × 128 frames are ray-cast at that size with per-pixel noise (1-4 grey
+#: levels) and a blur of 0.45-0.8 frame pixels (1.4-2.5°); a panorama's noise and blur are per panorama pixel,
 #: averaged down to the network size. A model trained on 6 frames keys on those frames' own pixels.
-AGREEMENT_IOU = 0.85
+AGREEMENT_IOU = 0.9
 #: Frame rate of the test video.
 FPS = 5.0
 
@@ -65,12 +64,14 @@ def raw_frames(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 
 @pytest.fixture(scope="module")
 def panoramas(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Equirect panoramas of the same 4 scenes (the tiny set is generated with seed 0), named by the frame stems."""
+    """Equirect panoramas of the same 4 scenes (the tiny set is generated with seed 0), named by the frame stems,
+    stitched as the frames' lenses saw them (``lens_vignetting``: no flat-field correction)."""
     from bev360.data.synthetic import equirect_frame
 
     folder = tmp_path_factory.mktemp("panoramas")
     for i in range(FRAMES):
-        layout.write_image(folder / f"{layout.stem(i)}.png", equirect_frame(seed=0, index=i, image_size=PANO))
+        pano = equirect_frame(seed=0, index=i, image_size=PANO, lens_vignetting=True)
+        layout.write_image(folder / f"{layout.stem(i)}.png", pano)
     return folder
 
 
@@ -220,12 +221,38 @@ def test_predict_over_a_video_with_stride_limit_and_frame_rate(
 ) -> None:
     frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
     video = write_video(tmp_path / "drive.mp4", frames + frames)  # 8 frames
-    summary, _ = run_predict(video, "stride=3", "limit=2", "video.fps=2.5", "png=false")
+    summary, objects = run_predict(video, "stride=3", "limit=2", "video.fps=2.5", "png=false", "batch_size=1")
     out = tmp_path / "out"
+    assert objects["trainer"].num_predict_batches == [
+        2
+    ]  # the progress bar's total: 8 frames, stride 3, limit 2
     assert sorted(p.name for p in out.glob("*.npz")) == ["drive_000000.npz", "drive_000003.npz"]
     assert not list(out.glob("*.png"))
     n, fps, _ = video_frames(out / VIDEO_FILE)
     assert n == 2 and fps == pytest.approx(2.5) and summary["written"] == 2
+
+
+@pytest.mark.parametrize(
+    ("frame_count", "stride", "limit", "length"),
+    [(8, 1, None, 8), (8, 3, None, 3), (8, 3, 2, 2), (7, 2, 9, 4)],
+)
+def test_a_video_with_a_frame_count_has_a_length(
+    raw_frames: Path, tmp_path: Path, frame_count: int, stride: int, limit: int | None, length: int
+) -> None:
+    """The container's frame count gives the loader a length (the progress bar's total); the frames yielded are
+    that many when the count is right, and decoding still stops where the video ends when it is not."""
+    from bev360.data.frames import PredictVideoFrames
+
+    frames = [layout.read_image(raw_frames / f"{s}.png") for s in stems()]
+    video = write_video(tmp_path / "drive.mp4", (frames * 2)[:frame_count])
+    dataset = PredictVideoFrames(
+        video, image_size=TINY_IMAGE, stride=stride, limit=limit, frame_count=frame_count
+    )
+    assert len(dataset) == length and len(list(dataset)) == length
+    wrong = PredictVideoFrames(video, image_size=TINY_IMAGE, stride=stride, limit=limit, frame_count=100)
+    assert len(list(wrong)) == length  # a count that is too high: the video's end still ends the loader
+    with pytest.raises(TypeError, match="reports no frame count"):
+        len(PredictVideoFrames(video, image_size=TINY_IMAGE))
 
 
 def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
@@ -239,7 +266,7 @@ def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
     """Equirect panoramas of the same scenes give what the raw frames give, at the network input and at its output.
 
     The input: the upright frame predict makes from each panorama is close to the dataset's stored frame of
-    that scene inside the lens circles (the frames carry vignetting and sensor noise, the panoramas other noise),
+    that scene inside the lens circles (both carry the lens vignetting; their sensor noise differs),
     much closer than to the other frames. The output, with ``confident_run``'s model: the masks thresholded at
     0.5 (neither empty nor everything) from the panoramas and from the raw frames overlap with a pooled IoU of
     at least ``AGREEMENT_IOU`` over the 4 frames, and clearly more than with the maps of other frames, or the
@@ -279,7 +306,11 @@ def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
         thresholded_iou(raw, pano[:, ::-1], threshold),
         thresholded_iou(raw, pano[:, :, ::-1], threshold),
     ]
-    print(f"raw vs equirect: pooled IoU {matched:.3f} at {threshold}; other pairings {np.round(others, 3)}")
+    per_frame = [thresholded_iou(raw[i : i + 1], pano[i : i + 1], threshold) for i in range(FRAMES)]
+    print(
+        f"raw vs equirect: pooled IoU {matched:.3f} at {threshold}, per frame {np.round(per_frame, 3)}; "
+        f"other pairings {np.round(others, 3)}"
+    )
     assert matched >= AGREEMENT_IOU, (matched, others)
     assert matched > max(others) + 0.2, (matched, others)
 
@@ -546,10 +577,32 @@ def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
         text=True,
         timeout=300,
     )
-    assert proc.returncode != 0
-    assert "UnregisteredTargetError" in proc.stderr and "model.loss._target_ = 'builtins.open'" in proc.stderr
+    assert proc.returncode == 2, proc.stderr
+    assert "error: UnregisteredTargetError" in proc.stderr
+    assert "model.loss._target_ = 'builtins.open'" in proc.stderr and "Traceback" not in proc.stderr
     assert not marker.exists()
     assert not [p for p in out.rglob("*") if p.suffix in (".npz", ".png", ".mp4", ".json")]
     assert not any(cwd.iterdir())
     with pytest.raises(UnregisteredTargetError):
         load_model(crafted)
+
+
+@pytest.mark.parametrize("missing", ["ckpt_path", "input"])
+def test_a_missing_checkpoint_or_input_is_one_line_and_creates_no_output_folder(
+    ckpt: Path, raw_frames: Path, tmp_path: Path, missing: str
+) -> None:
+    paths = {"ckpt_path": ckpt, "input": raw_frames, missing: tmp_path / "nowhere" / missing}
+    out, cwd = tmp_path / "out", tmp_path / "cwd"
+    cwd.mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.predict", *(f"{k}={v}" for k, v in paths.items()), f"out={out}"],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: {missing}={paths[missing]}: no such file or folder"), proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists() and not any(cwd.iterdir())

@@ -56,6 +56,7 @@ from torch import Tensor, nn
 from bev360.config import CONFIG_DIR
 from bev360.inference import LoadedModel, load_model
 from bev360.models.net import BEVNet
+from bev360.runs import user_errors
 
 #: ``format=`` options.
 FORMATS = ("onnx", "torch_export", "hf")
@@ -574,7 +575,8 @@ def export(cfg: DictConfig) -> dict[str, Any]:
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="export")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point: ``python -m bev360.export ckpt_path=PATH format=onnx|torch_export|hf out=PATH``."""
-    export(cfg)  # an error ends the command with Hydra's report of it and exit status 1
+    with user_errors((ExportError,)):  # bad input or a failed parity check: one line, exit status 2
+        export(cfg)
 
 
 if __name__ == "__main__":

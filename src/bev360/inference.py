@@ -87,6 +87,7 @@ class LoadedModel:
             metrics=metrics,
             stage=stage,
             training_data=training_data,
+            synthetic_data=bool(data.get("synthetic")),
             command=self.train_command,
             source=self.source,
         )

@@ -53,7 +53,7 @@ from bev360.config import check_config
 from bev360.data.frames import INPUT_FORMATS, EmptyInputError, FrameSource, PredictDataModule, open_source
 from bev360.geometry import BEVGrid
 from bev360.models.net import BEVNet
-from bev360.runs import CONFIG_DIR, RankedLogger, null_group_overrides, task_wrapper
+from bev360.runs import CONFIG_DIR, RankedLogger, null_group_overrides, task_wrapper, user_errors
 
 log = RankedLogger(__name__)
 
@@ -442,6 +442,8 @@ def predict(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         with warnings.catch_warnings():
             # Frames carry their stems, so the writer needs no batch indices, which a video's loader cannot give.
             warnings.filterwarnings("ignore", message="Couldn't infer the batch indices")
+            # A video's length is its frame count, for the progress bar; one worker decodes it (frames.py).
+            warnings.filterwarnings("ignore", message="Your `IterableDataset` has `__len__` defined")
             trainer.predict(predictor, datamodule=datamodule, return_predictions=False)
         status = "done"
     finally:
@@ -504,6 +506,20 @@ def print_predict_summary(summary: Mapping[str, Any]) -> None:
 REQUIRED = ("ckpt_path", "input", "out")
 
 
+def missing_paths(argv: Sequence[str]) -> list[str]:
+    """What is wrong with the ``ckpt_path`` / ``input`` paths ``argv`` names, checked before Hydra creates ``out``:
+    a missing one would otherwise leave an ``out`` folder holding only the log of the failure."""
+    problems = []
+    for arg in argv[1:]:
+        key, sep, value = arg.partition("=")
+        if sep and key in ("ckpt_path", "input") and value and "${" not in value and not Path(value).exists():
+            what = (
+                "checkpoint (.ckpt) or pretrained folder" if key == "ckpt_path" else "image, folder or video"
+            )
+            problems.append(f"{key}={value}: no such file or folder (expected a {what})")
+    return problems
+
+
 def missing_options(argv: Sequence[str]) -> list[str]:
     """The ``REQUIRED`` options ``argv`` (the command line, program name first) does not set; [] when it passes a
     flag (``--help``, ``--cfg job``, ``-m``, ...), which Hydra answers itself."""
@@ -516,8 +532,9 @@ def missing_options(argv: Sequence[str]) -> list[str]:
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="predict")
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point."""
-    predict(cfg)
+    """Hydra entry point: bad input (a crafted checkpoint, an unreadable input, ...) is one line and exit status 2."""
+    with user_errors():
+        predict(cfg)
 
 
 if __name__ == "__main__":
@@ -527,4 +544,7 @@ if __name__ == "__main__":
             f"bev360.predict needs {' '.join(f'{k}=...' for k in REQUIRED)}; missing: {', '.join(missing)}. "
             "See python -m bev360.predict --help"
         )
+    if problems := missing_paths(sys.argv):
+        print("\n".join(f"error: {p}" for p in problems), file=sys.stderr)
+        sys.exit(2)
     main()

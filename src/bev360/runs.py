@@ -7,11 +7,13 @@ logging).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
 import subprocess
-from collections.abc import Callable, Mapping
+import sys
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -49,7 +51,8 @@ log = RankedLogger(__name__)
 
 
 def task_wrapper(task: F) -> F:
-    """Run a task; on failure log the traceback to the run log and re-raise; always close an open W&B run.
+    """Run a task; on failure log the traceback (bad input: its one-line message) and re-raise; always close an
+    open W&B run.
 
     Closing the W&B run matters in multiruns and Optuna loops: otherwise the next WandbLogger silently reuses
     the open run (docs/reference.md#task-wrapper-and-instantiators).
@@ -59,6 +62,9 @@ def task_wrapper(task: F) -> F:
     def wrapped(cfg: DictConfig, *args: Any, **kwargs: Any) -> Any:
         try:
             return task(cfg, *args, **kwargs)
+        except _user_error_types() as err:  # bad input: its message says it all (see user_errors)
+            log.error(f"task failed: {type(err).__name__}: {err}")
+            raise
         except Exception:
             log.exception("task failed")
             raise
@@ -69,6 +75,33 @@ def task_wrapper(task: F) -> F:
             _finish_wandb()
 
     return wrapped  # type: ignore[return-value]
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean bad input (a path, a file, an option), not a bug in bev360."""
+    from bev360.config import ConfigTypeError
+    from bev360.data.errors import DatasetLayoutError
+    from bev360.data.frames import InputError
+    from bev360.models.hub import PretrainedFormatError
+    from bev360.record import RecordError
+    from bev360.registry import UnregisteredTargetError
+
+    return (FileNotFoundError, UnregisteredTargetError, PretrainedFormatError, InputError, ConfigTypeError,
+            DatasetLayoutError, RecordError)  # fmt: skip
+
+
+@contextlib.contextmanager
+def user_errors(extra: tuple[type[BaseException], ...] = ()) -> Iterator[None]:
+    """Around a command's entry point: bad input ends the process with one line on stderr and exit status 2.
+
+    The line is ``error: <ExceptionName>: <message>`` (the messages name the file or key and the fix); a
+    traceback would only hide it. Anything else (a bug) propagates, traceback and all.
+    """
+    try:
+        yield
+    except _user_error_types() + extra as err:
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
 
 
 def _finish_wandb() -> None:

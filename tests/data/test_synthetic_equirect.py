@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from bev360.data import layout
 from bev360.data import synthetic as S
@@ -69,6 +71,31 @@ def test_remapped_panorama_of_the_real_scene_is_close_despite_vignetting_and_noi
     other = equirect_to_upright(S.equirect_frame(3, 1, PANO), camera, FRAME)
     _, _, inside = equirect_remap(camera, FRAME, PANO)
     assert _mad(up, frame, inside) < _mad(other, frame, inside) / 2
+
+
+def test_lens_vignetting_darkens_the_panorama_as_the_frame_lens_does():
+    """``lens_vignetting``: each direction loses ``vignetting · r^2.5`` of its light, r the lens radius of the frame
+    pixel that sees it, so the remapped panorama matches the vignetted frame; without it, the frame's dark lens
+    rims are missing from the panorama."""
+    camera = DualFisheyeCamera(image_size=FRAME)
+    scene = dataclasses.replace(S.frame_scene(0, 1), vignetting=0.35, noise_sigma=0.0)
+    flat, _ = S.render_equirect(scene, PANO)
+    dark, _ = S.render_equirect(scene, PANO, lens_vignetting=True)
+    np.testing.assert_array_equal(S.render_equirect(_clean(scene), PANO, lens_vignetting=True)[0], flat)
+    # Straight ahead (r = 0) nothing changes; sideways (90° off both lens axes, r near 1) up to 35 % goes.
+    h, w = PANO
+    ratio = dark.astype(np.float64).sum(axis=2) / np.maximum(flat.astype(np.float64).sum(axis=2), 1.0)
+    ahead = ratio[h // 2 - 4 : h // 2 + 4, w // 2 - 4 : w // 2 + 4]
+    assert abs(ahead.mean() - 1.0) < 0.02, ahead.mean()
+    side = ratio[h // 2 - 4 : h // 2 + 4, w // 4 - 4 : w // 4 + 4]  # 90° left of forward, on the lens rims
+    x_g, y_g = camera.project(torch.tensor([0.0, 1.0, 0.0])).tolist()
+    r = math.hypot(2 * x_g - 1 if x_g > 0 else 2 * x_g + 1, y_g)
+    assert 0.8 < r < 1.0 and abs(side.mean() - (1 - 0.35 * r**2.5)) < 0.02, (side.mean(), r)
+    frame, _ = S.render_frame(scene, camera, FRAME)
+    _, _, inside = equirect_remap(camera, FRAME, PANO)
+    with_vig = _mad(equirect_to_upright(dark, camera, FRAME), frame, inside)
+    without = _mad(equirect_to_upright(flat, camera, FRAME), frame, inside)
+    assert with_vig < 0.6 * without, (with_vig, without)
 
 
 def test_equirect_frame_shows_the_frame_a_generated_set_stores(tiny_dataset: Path):

@@ -83,6 +83,19 @@ def test_a_card_without_a_record_says_so(tmp_path: Path) -> None:
     assert "| IoU_100 (100 m square) | not recorded |" in card and "`not recorded`" in card
 
 
+@pytest.mark.parametrize("synthetic", [True, False])
+def test_the_card_licence_follows_the_training_data(tmp_path: Path, synthetic: bool) -> None:
+    """MIT only for weights trained on bev360's synthetic set; real (or unknown) data: `other`, with why."""
+    card = ModelCardInfo(synthetic_data=synthetic)
+    text = (_net().save_pretrained(tmp_path / "x", card=card) / "README.md").read_text()
+    meta = text.split("---\n")[1]
+    if synthetic:
+        assert "license: mit" in meta and "| licence of the weights | MIT" in text
+    else:
+        assert "license: other" in meta and "license_name: dur360bev-unconfirmed" in meta
+        assert "license: mit" not in meta and "check the training data's terms" in text
+
+
 def _edit_config(folder: Path, tmp_path: Path, edit: Any) -> Path:
     copy = tmp_path / "edited"
     copy.mkdir()

@@ -94,6 +94,7 @@ def _cmd_equirect(args: argparse.Namespace) -> int:
         height=args.height,
         out=args.out,
         frames=args.frames,
+        lens_vignetting=args.lens_vignetting,
         progress=not args.quiet,
     )
     count = len(list(folder.glob("*.png")))
@@ -174,6 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=512, help="panorama height H (width 2H; default 512)")
     p.add_argument("--out", default=None, help="folder for <stem>.png (default ROOT/equirect)")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames (default all)")
+    p.add_argument(
+        "--lens-vignetting",
+        action="store_true",
+        help="darken as the frames' lenses do (a panorama stitched without flat-field correction)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_equirect)
 

@@ -375,6 +375,10 @@ class PredictVideoFrames(IterableDataset):
     ``"<path>#<n>"``, ``index`` the position among the frames yielded, and ``done`` is ``is_done(stem)`` (a frame
     already predicted: its picture is still needed for the video, its network output is not). A video is decoded
     by one process: use it with at most one loader worker.
+
+    ``frame_count``, the container's frame count (``FrameSource.frame_count``), gives the dataset a length, the
+    frames it will yield if the count is right, so progress bars show a total; None: no length. The count is
+    a hint: decoding stops where the video ends, before or after it.
     """
 
     def __init__(
@@ -387,12 +391,20 @@ class PredictVideoFrames(IterableDataset):
         stride: int = 1,
         limit: int | None = None,
         is_done: Callable[[str], bool] | None = None,
+        frame_count: int | None = None,
     ) -> None:
         self.path = Path(path)
         self.maker = _FrameMaker(input_format, image_size, camera, display)
         self.stride = _positive("stride", stride)
         self.limit = None if limit is None else _positive("limit", limit)
         self.is_done = is_done
+        self.frame_count = None if frame_count is None else _positive("frame_count", frame_count)
+
+    def __len__(self) -> int:
+        if self.frame_count is None:
+            raise TypeError(f"{self.path} reports no frame count")
+        n = math.ceil(self.frame_count / self.stride)
+        return n if self.limit is None else min(n, self.limit)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         worker = torch.utils.data.get_worker_info()
@@ -521,6 +533,7 @@ class PredictDataModule(L.LightningDataModule):
                 self.stride,
                 self.limit,
                 self.is_done,
+                self.source.frame_count,
             )
         return PredictFrames(self.files, self.input_format, self.image_size, self.camera, self.display)
 

@@ -65,11 +65,15 @@ class ModelCardInfo:
         command: the command line that trained the network.
         source: the checkpoint the weights came from.
         extra: more ``name: value`` lines for the card's training table.
+        synthetic_data: True when the network was trained on bev360's synthetic set only: the weights then carry
+            the project's licence (MIT). Otherwise (real Dur360BEV frames, or unknown) the card says ``other``: the
+            dataset's licence is not confirmed (docs/reference.md#dataset-licence), so the weights' terms are not either.
     """
 
     metrics: Mapping[str, float | None] | None = None
     stage: str | None = None
     training_data: str | None = None
+    synthetic_data: bool = False
     command: str | None = None
     source: str | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
@@ -312,7 +316,11 @@ def model_card(net: BEVNet, config: Mapping[str, Any], card: ModelCardInfo | Non
     parts = net.param_breakdown()
     params = sum(parts.values())
     data = ModelCardData(
-        library_name="bev360", license="mit", tags=list(TAGS), pipeline_tag="image-segmentation"
+        library_name="bev360",
+        license="mit" if card.synthetic_data else "other",
+        license_name=None if card.synthetic_data else "dur360bev-unconfirmed",
+        tags=list(TAGS),
+        pipeline_tag="image-segmentation",
     )
     names = {
         "iou_100": "IoU_100 (100 m square)",
@@ -340,6 +348,12 @@ def model_card(net: BEVNet, config: Mapping[str, Any], card: ModelCardInfo | Non
         metric_rows=rows,
         stage=card.stage or "(not recorded)",
         training_data=card.training_data or "not recorded",
+        licence=(
+            "MIT, as bev360: trained on its synthetic set only"
+            if card.synthetic_data
+            else "not confirmed: trained on data outside bev360 (the Dur360BEV dataset's licence is not confirmed); "
+            "check the training data's terms before redistributing these weights"
+        ),
         command=card.command or "not recorded",
         source=card.source or "not recorded",
         extra=list(card.extra.items()),

@@ -412,8 +412,21 @@ def _equirect_bundle(image_size: tuple[int, int]) -> RayBundle:
     return _EQUIRECT_CACHE[image_size]
 
 
+def _equirect_lens_radius(image_size: tuple[int, int]) -> np.ndarray:
+    """Lens-local radius (H·W,) of the pixel each panorama ray lands on in :func:`render_frame`'s default camera.
+
+    The lens that sees a direction is the one it is in front of (angle ≤ 90°), so every radius is inside the
+    lens circle; :func:`render_frame` darkens that pixel by ``vignetting · r^2.5``.
+    """
+    rays = torch.from_numpy(equirect_directions(image_size).reshape(-1, 3))
+    uv = DualFisheyeCamera(image_size=image_size).project(rays).numpy()
+    xg, yg = uv[:, 0], uv[:, 1]
+    u = np.where(xg > 0, 2 * xg - 1, 2 * xg + 1)
+    return np.minimum(np.sqrt(u * u + yg * yg), 1.0).astype(np.float32)
+
+
 def render_equirect(
-    scene: Scene, image_size: tuple[int, int] = EQUIRECT_SIZE
+    scene: Scene, image_size: tuple[int, int] = EQUIRECT_SIZE, lens_vignetting: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast one 2:1 equirectangular panorama of ``scene``: (RGB uint8 (H, W, 3), instance map int32 (H, W)).
 
@@ -421,7 +434,10 @@ def render_equirect(
     the panorama convention of :mod:`bev360.geometry.equirect` (centre column forward, right = towards −y).
     Hits, shading, exposure, white balance, blur (``scene.blur_sigma`` panorama pixels) and sensor noise
     (``scene.noise_sigma``, drawn from ``scene.noise_seed`` for this image shape) are the frame's; a panorama
-    has no vignetting and no black area outside lens circles. Instance ids are those of :func:`render_frame`.
+    has no black area outside lens circles. By default it has no vignetting either (a flat-field corrected
+    stitch); ``lens_vignetting`` darkens each direction by ``scene.vignetting · r^2.5``, r the lens radius of the
+    frame pixel that sees it, as a panorama stitched from the frames without that correction would be. Instance
+    ids are those of :func:`render_frame`.
     """
     h, w = int(image_size[0]), int(image_size[1])
     if w != 2 * h or h < 16:
@@ -432,6 +448,8 @@ def render_equirect(
     hits = cast(scene, bundle)
     colour = shade(scene, bundle, hits)
     colour *= scene.exposure * np.asarray(scene.white_balance, np.float32)
+    if lens_vignetting:
+        colour *= (1.0 - scene.vignetting * _equirect_lens_radius((h, w))[bundle.order] ** 2.5)[:, None]
     img: np.ndarray = np.zeros((h * w, 3), dtype=np.float32)
     img[bundle.order] = colour
     img = img.reshape(h, w, 3)
@@ -448,15 +466,18 @@ def render_equirect(
     return rgb, inst.reshape(h, w)
 
 
-def equirect_frame(seed: int, index: int, image_size: tuple[int, int] = EQUIRECT_SIZE) -> np.ndarray:
+def equirect_frame(
+    seed: int, index: int, image_size: tuple[int, int] = EQUIRECT_SIZE, lens_vignetting: bool = False
+) -> np.ndarray:
     """RGB uint8 (H, W, 3) panorama of frame ``index`` of the synthetic set generated with ``seed``.
 
     The scene is the one ``synthetic.generate(..., seed=seed)`` writes as frame ``index``
     (:func:`~bev360.data.synthetic.sampling.frame_scene`), so its labels are that frame's label file.
+    ``lens_vignetting``: see :func:`render_equirect`.
     """
     if int(seed) < 0 or int(index) < 0:
         raise ValueError(
             f"seed and index must be >= 0 (a frame of a generated set), got seed={seed}, index={index}"
         )
-    rgb, _ = render_equirect(frame_scene(int(seed), int(index)), image_size)
+    rgb, _ = render_equirect(frame_scene(int(seed), int(index)), image_size, lens_vignetting)
     return rgb

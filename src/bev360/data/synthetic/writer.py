@@ -323,6 +323,7 @@ def write_equirect(
     out: str | Path | None = None,
     frames: int | None = None,
     progress: bool = True,
+    lens_vignetting: bool = False,
 ) -> Path:
     """Ray-cast 2:1 equirectangular panoramas (``height`` × 2·``height``) of a generated set's frames.
 
@@ -330,7 +331,8 @@ def write_equirect(
     (:func:`~bev360.data.synthetic.render.render_equirect`) and written as ``out/<stem>.png`` (default
     ``root/equirect``), atomically; frames whose panorama exists are skipped, so an interrupted run resumes. The
     set must have been generated with ``seed``: frame 0's label file is compared with the one that seed gives,
-    and a mismatch is refused (the panoramas would show other scenes than the labels).
+    and a mismatch is refused (the panoramas would show other scenes than the labels). ``lens_vignetting``
+    darkens each direction as the frames' lens darkens the pixel that sees it.
     """
     tree = layout.Layout(Path(root))
     stems = tree.list_stems("complete")
@@ -358,7 +360,7 @@ def write_equirect(
     with _frame_progress(progress) as bar:
         task = bar.add_task("panoramas", total=len(todo))
         for s in todo:
-            pano = equirect_frame(seed, int(s), (int(height), 2 * int(height)))
+            pano = equirect_frame(seed, int(s), (int(height), 2 * int(height)), lens_vignetting)
             _atomic(folder / f"{s}.png", layout.write_image, pano)
             bar.advance(task)
     return folder
