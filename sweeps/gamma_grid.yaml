@@ -2,6 +2,8 @@
 # and one metrics.json each, under logs/gamma_grid/multiruns/<date>_<time>/<job>/.
 #   python -m bev360.train --config-dir sweeps --config-name gamma_grid sampler=coarse_fine backbone=efficientnet_b0
 # Extra comma lists on the command line multiply the grid (e.g. `seed=0,1` → 16 jobs); `make sweep-grid`.
+# Each run records its seed in metrics.json, and `python -m bev360.report` aggregates the runs that differ only in
+# seed: mean ± std, the 95 % Student-t interval of the mean and n per γ, error bars in the plots.
 defaults:
   - train
   - _self_

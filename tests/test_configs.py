@@ -35,6 +35,8 @@ SWITCH_PARTS = {
     "fine_order": "sampler",
     "embedding_coords": "sampler",
 }
+#: Compat switches the data options read, → the key that takes them (docs/validation.md).
+DATA_SWITCHES = {"val_source": "data.val_source"}
 SAMPLER_SWITCHES = {
     "dense": {"bev_flips"},
     "coarse_fine": {"shared_coarse_permutation", "fine_order", "embedding_coords"},
@@ -75,6 +77,8 @@ def test_every_combination_composes(backbone: str, sampler: str, loss: str, comp
             assert switch not in model["sampler"]
             continue
         assert _switch_node(model, switch)[switch] == switches[switch]
+    expected_val_source = "test_block" if compat == "paper" else "train_holdout"
+    assert cfg.data.val_source == switches["val_source"] == expected_val_source
     for part in (model, model["backbone"], model["sampler"], model["loss"]):
         assert "compat" not in part
     assert "neck" not in model  # `neck: null`: the sampler's default neck
@@ -228,11 +232,11 @@ def test_compat_options_set_the_same_switches_with_opposite_values() -> None:
     clean = OmegaConf.to_container(compose_config("train", PATHS).compat)
     paper = OmegaConf.to_container(compose_config("train", ["compat=paper", *PATHS]).compat)
     assert (clean.pop("name"), paper.pop("name")) == ("clean", "paper")
-    assert set(clean) == set(paper) == set(SWITCH_PARTS)
+    assert set(clean) == set(paper) == set(SWITCH_PARTS) | set(DATA_SWITCHES)
     assert all(clean[key] != paper[key] for key in clean)  # paper turns every quirk on
 
 
-@pytest.mark.parametrize("switch", sorted(SWITCH_PARTS))
+@pytest.mark.parametrize("switch", sorted(SWITCH_PARTS | DATA_SWITCHES))
 def test_one_switch_alone_changes_only_its_part(switch: str) -> None:
     """`compat.<switch>=<paper value>` on top of compat=clean changes that one key of the model config."""
     paper = compose_config("train", ["compat=paper", *PATHS]).compat[switch]
@@ -244,7 +248,8 @@ def test_one_switch_alone_changes_only_its_part(switch: str) -> None:
     assert flipped["compat"] == {**clean["compat"], switch: paper} and flipped["compat"]["name"] == "clean"
     a, b = _leaves(clean), _leaves(flipped)
     changed = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
-    assert changed == {f"compat.{switch}", ".".join(filter(None, ("model", SWITCH_PARTS[switch], switch)))}
+    part = DATA_SWITCHES.get(switch) or ".".join(filter(None, ("model", SWITCH_PARTS[switch], switch)))
+    assert changed == {f"compat.{switch}", part}
 
 
 def _leaves(node: object, prefix: str = "") -> dict[str, object]:

@@ -52,8 +52,12 @@ def uneven_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_eval_loaders_give_each_held_out_frame_to_one_rank(uneven_dataset: Path) -> None:
-    datamodule = Dur360BEVDataModule(root=uneven_dataset, batch_size=1, image_size=TINY_IMAGE)
+    # test_block: val is the held-out block too, so both evaluation loaders split the same uneven 3 frames
+    datamodule = Dur360BEVDataModule(
+        root=uneven_dataset, batch_size=1, image_size=TINY_IMAGE, val_source="test_block"
+    )
     datamodule.setup("fit")
+    datamodule.setup("test")
     assert len(datamodule.val_set) == UNEVEN_VAL
     assert isinstance(datamodule.val_dataloader().sampler, SequentialSampler)  # no trainer: one process
     seen = []
@@ -78,7 +82,7 @@ def _model_and_frames(checkpoint: dict[str, Any]) -> tuple[L.LightningModule, di
     model.load_state_dict(checkpoint["state_dict"])
     datamodule = instantiate(cfg.data)
     datamodule.setup("test")
-    frames = collate_bev([datamodule.val_set[i] for i in range(len(datamodule.val_set))])
+    frames = collate_bev([datamodule.test_set[i] for i in range(len(datamodule.test_set))])
     return model.eval(), frames
 
 
@@ -186,9 +190,10 @@ def test_two_process_fit_and_post_fit_test(uneven_dataset: Path, tmp_path: Path)
     fit = [json.loads((probe / f"fit_rank{r}.json").read_text()) for r in range(2)]
     test = [json.loads((probe / f"test_rank{r}.json").read_text()) for r in range(2)]
 
-    datamodule = Dur360BEVDataModule(root=uneven_dataset)
+    # data.val_source=test_block, as the run's fast overrides: validation and test both see the held-out block
+    datamodule = Dur360BEVDataModule(root=uneven_dataset, val_source="test_block")
     datamodule.setup("test")
-    stems = sorted(datamodule.val_set.stems[i] for i in datamodule.val_set.indices)
+    stems = sorted(datamodule.test_set.stems[i] for i in datamodule.test_set.indices)
     assert len(stems) == UNEVEN_VAL
     for stage, records in (("validate", fit), ("test", test)):
         seen = [s for rec in records for s in rec["seen"][stage]]
@@ -244,6 +249,8 @@ def test_the_ddp_recipe_in_the_trainer_config_runs_as_written(tmp_path, tiny_dat
     recipe = re.search(r"`python -m (bev360\.train [^`]+)`", comment).group(1).split()
     assert recipe[:2] == ["bev360.train", "debug=smoke"] and "trainer=ddp" in recipe
     data = [f"data.root={tiny_dataset}", "data.synthetic=null", *TINY_GRID, "sampler=coarse_fine"]
+    # the tiny set's 6 training frames leave no val block for two processes: validate on the held-out block
+    data += ["data.val_source=test_block"]
     data += ["model.sampler.n_coarse=400", "model.sampler.n_anchor=20", "model.sampler.n_fine=400"]
     cmd = [
         sys.executable,

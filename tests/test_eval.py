@@ -19,7 +19,7 @@ from helpers.config import compose_config
 
 def predicted_cells(model: torch.nn.Module, datamodule: Any) -> tuple[int, int]:
     """(cells predicted as vehicle, all cells) of the model over the held-out frames, at the metric's logit > 0."""
-    frames = collate_bev([datamodule.val_set[i] for i in range(len(datamodule.val_set))])
+    frames = collate_bev([datamodule.test_set[i] for i in range(len(datamodule.test_set))])
     with torch.no_grad():
         seg = model.eval()(frames["image"])["seg"]
     return int((seg > 0).sum()), seg.numel()
@@ -50,6 +50,9 @@ def test_eval_reproduces_the_final_validation(trained_run, compose_eval, tmp_pat
     ckpt = trained_run["summary"]["checkpoint"]
     metrics, objects = evaluate(compose_eval(f"ckpt_path={ckpt}"))
     val = trained_run["summary"]["val"]
+    # eval tests the held-out block; the run validated on that same block (data.val_source=test_block, the fast
+    # overrides), so the two must agree (tests/data/test_val_split.py compares eval with test under train_holdout)
+    assert trained_run["summary"]["val_source"] == objects["record"].val_source == "test_block"
     for r in (100, 50, 20):
         assert metrics[f"test/iou_{r}"] == pytest.approx(val[f"iou_{r}"], abs=1e-7)
     # not 0 == 0: the trained model predicts vehicle cells, a part of the grid, some of them right

@@ -41,6 +41,8 @@ def full_record(tmp: Path) -> RunRecord:
         eff_score=100 * 0.3125 / 8.4,
         val={"iou_100": 0.31, "loss": 1.25},
         test={"iou_100": 0.3125, "precision_100": 0.6},
+        split_frames={"train": 380, "val": 43, "test": 48},
+        val_source="train_holdout",
         sampler="coarse_fine",
         backbone="efficientnet_b4",
         loss="focal",

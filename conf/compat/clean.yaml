@@ -28,3 +28,6 @@ compat:
   normalize: imagenet
   # Backbone: timm's EfficientNet BatchNorm momentum 0.1 / eps 1e-5 (#quirk-efficientnet-batchnorm-settings)
   reference_batchnorm: false
+  # Dur360BEVDataModule: validate on blocks carved from the training frames, apart from the held-out test block
+  # (docs/validation.md)
+  val_source: train_holdout

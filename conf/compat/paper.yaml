@@ -25,3 +25,5 @@ compat:
   normalize: reference
   # EfficientNet BatchNorm momentum 0.01 / eps 1e-3 (#quirk-efficientnet-batchnorm-settings)
   reference_batchnorm: true
+  # validation on the held-out test block, the block finally reported (docs/validation.md)
+  val_source: test_block

@@ -35,8 +35,18 @@ label_limits:
   max_size_m: 30.0
   max_xy_m: 200.0
   max_z_m: 20.0
+# where validation comes from (docs/validation.md): train_holdout (compat=clean) carves val_fraction of the
+# training frames in val_blocks evenly spaced contiguous blocks, dropping val_guard frames either side of each from
+# training; test_block (compat=paper) validates on the held-out test block, as the reference. test is always that block
+val_source: ${compat.val_source}
+val_fraction: 0.1
+val_blocks: 4
+# 3 s at the camera's 15 Hz: neighbouring frames of a drive show nearly the same scene
+val_guard: 45
 shuffle_train: true
 # keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
 cache: false
 drop_last: false
+# read each frame's LiDAR sweep (items get `points`); only models that use them need it (docs/distillation.md)
+load_lidar: false
 synthetic: null

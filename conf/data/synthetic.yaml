@@ -36,12 +36,24 @@ label_limits:
   max_size_m: 30.0
   max_xy_m: 200.0
   max_z_m: 20.0
+# where validation comes from (docs/validation.md): train_holdout (compat=clean) carves val_fraction of the
+# training frames in val_blocks evenly spaced contiguous blocks, dropping val_guard frames either side of each from
+# training; test_block (compat=paper) validates on the held-out test block, as the reference. test is always that block
+val_source: ${compat.val_source}
+val_fraction: 0.1
+val_blocks: 4
+# synthetic frames are drawn independently, so nothing leaks; 2 keep the protocol of the real set
+val_guard: 2
 shuffle_train: true
 # keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
 cache: false
 drop_last: false
+# read each frame's LiDAR sweep (items get `points`); only models that use them need it (docs/distillation.md)
+load_lidar: false
 # kwargs of bev360.data.synthetic.generate: the default set (synthetic.DEFAULT_FRAMES frames, seed 0)
 synthetic:
   frames: 480
   seed: 0
   workers: 2
+  # render OS1-128 sweeps too (about 9.4 MB per frame); true on a set generated without them renders only those
+  lidar: false

@@ -41,6 +41,14 @@ hydra:
     timeout: null
     # failed trials in one call before the sweep stops with an error (null: n_trials)
     max_failures: null
+    # seeds per trial: null runs one job per trial at the config's `seed`; a list, e.g. [0, 1, 2], runs each
+    # trial's point once per seed (seed=<s>, in trial_<n>/seed_<s>/), tells Optuna the mean objective over the
+    # seeds and keeps each seed's result as the trial's `seed_results` (seed, value, IoUs, run dir), with the
+    # means and `<name>_std` (e.g. iou_100_std) beside them. A seed that fails fails the trial, with its error.
+    # Pruning: only the first seed's job reports to the pruner (the later ones run without
+    # callbacks.optuna_pruning), so every trial is judged on the same seed's learning curve; a pruned first
+    # seed ends the trial. `seed=` on the command line or in params cannot be combined with seeds.
+    seeds: null
     # a worker that dies mid-trial: on a journal or SQLite file its lease lock (beside the file) is freed at once;
     # on a database its heartbeats (every heartbeat_interval s) stop and the trial is failed after grace_period s.
     # Either way a copy of the trial is queued again, at most max_retry times, and the next worker runs it.

@@ -35,6 +35,7 @@ from bev360.runs import (
     task_wrapper,
     write_metrics,
 )
+from bev360.train import split_fields
 
 log = RankedLogger(__name__)
 
@@ -97,7 +98,11 @@ def _task_overrides() -> list[str]:
 
 @task_wrapper
 def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Test the checkpoint ``cfg.ckpt_path`` on its held-out data; write metrics.json in the run dir."""
+    """Test the checkpoint ``cfg.ckpt_path`` on its held-out data; write metrics.json in the run dir.
+
+    The data module's ``test`` split is evaluated: the held-out block, whatever ``data.val_source`` the run
+    validated on (docs/validation.md). The record counts the frames of every split of that data.
+    """
     start = time.perf_counter()
     ckpt_path = resolve_ckpt_path(cfg)
     if ckpt_path is None:
@@ -137,6 +142,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         params_m=getattr(model, "params_m", None),
         eff_score=test.get("test/eff_score"),
         test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        **split_fields(datamodule),
         experiment=choices.get("experiment"),
         **model_fields(model, choices, compat_name),
         neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,

@@ -208,7 +208,7 @@ def eval_parity(
     model, cfg = _load_run(checkpoint)
     datamodule = instantiate(cfg.data)
     datamodule.setup("test")
-    dataset = datamodule.val_set
+    dataset = datamodule.test_set
     n = min(int(frames), len(dataset))
     if n < 1:
         raise ValueError(f"the held-out split of {cfg.data.root} is empty; parity needs at least one frame")

@@ -140,9 +140,7 @@ class BEVLitModule(L.LightningModule):
             logger=False,
         )
         self.grid = grid
-        self.net = BEVNet(
-            backbone=backbone, sampler=sampler, neck=neck, grid=lattice, camera=camera, out_grid=grid
-        )
+        self.net = self._build_net(backbone, sampler, neck, lattice, camera, grid)
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
         for module in self.net.modules():
@@ -166,6 +164,21 @@ class BEVLitModule(L.LightningModule):
         self._pending_grads: dict[str, Tensor] | None = None
         self._step_guard = StepGuard(limit=int(max_consecutive_skipped_steps))
         self._non_finite_frames: str | None = None
+
+    def _build_net(
+        self,
+        backbone: nn.Module,
+        sampler: Callable[..., nn.Module],
+        neck: Callable[..., nn.Module] | None,
+        lattice: BEVGrid,
+        camera: DualFisheyeCamera,
+        grid: BEVGrid,
+    ) -> nn.Module:
+        """The network this module trains (a BEVNet); a subclass with another input builds its own here
+        (``bev360.distill.LidarTeacherModule``)."""
+        return BEVNet(
+            backbone=backbone, sampler=sampler, neck=neck, grid=lattice, camera=camera, out_grid=grid
+        )
 
     # ------------------------------------------------------------------ set-up
     def setup(self, stage: str) -> None:
@@ -218,16 +231,25 @@ class BEVLitModule(L.LightningModule):
                 "set grid.rows/grid.cols/grid.resolution to match the dataset's BEV targets"
             )
 
+    def _forward_batch(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+        """The network's outputs for a batch: the image through ``forward`` (a LiDAR model reads its points)."""
+        return self(batch["image"])
+
     def _shared_step(self, batch: Mapping[str, Any]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         self._check_batch(batch)
-        out = self(batch["image"])
+        out = self._forward_batch(batch)
         losses = self.loss(out, batch)
         return out, losses
+
+    def _training_losses(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+        """The loss terms of a training micro-batch (``loss`` is back-propagated); distillation adds its own
+        (``bev360.distill.DistillModule``)."""
+        return self._shared_step(batch)[1]
 
     # ------------------------------------------------------------------ training
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
         """One micro-batch: forward, BEVLoss, log the terms; returns the loss to back-propagate."""
-        _, losses = self._shared_step(batch)
+        losses = self._training_losses(batch)
         bs = batch["image"].shape[0]
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=bs)
         for key in ("loss_seg", "loss_center", "loss_offset", "w_s", "w_c", "w_o"):

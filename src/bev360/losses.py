@@ -277,3 +277,112 @@ class BEVLoss(nn.Module):
             "w_c": self.w_c.detach(),
             "w_o": self.w_o.detach(),
         }
+
+
+# ---------------------------------------------------------------------------------------------- distillation
+def binary_kd(
+    student_logits: Tensor, teacher_logits: Tensor, temperature: float = 1.0, mask: Tensor | None = None
+) -> Tensor:
+    """T² · KL(Bernoulli(σ(t/T)) ‖ Bernoulli(σ(s/T))), the mean over cells (or over ``mask``'s cells).
+
+    The binary form of Hinton's soft-target loss, per cell: 0 where the student's tempered probability equals the
+    teacher's, whatever that probability, and T² keeps its gradient's scale independent of T. In float32.
+    """
+    _check_same_shape("binary_kd", student_logits, teacher_logits, "student logits", "teacher logits")
+    s = student_logits.float() / temperature
+    t = teacher_logits.detach().float() / temperature
+    p = torch.sigmoid(t)
+    # KL = BCE(s; p) − H(p): the teacher's own entropy is subtracted so that agreement costs nothing
+    kl = F.binary_cross_entropy_with_logits(s, p, reduction="none") - F.binary_cross_entropy_with_logits(
+        t, p, reduction="none"
+    )
+    return _reduce(kl, _mask_weights("binary_kd", mask, kl), "mean") * temperature**2
+
+
+def feature_mse(student: Tensor, teacher: Tensor) -> Tensor:
+    """Mean squared difference of two (B, C, R, C') BEV feature maps; the student's is resized to the teacher's
+    cells (bilinear) when the two lattices differ. In float32; the teacher side carries no gradient."""
+    if student.dim() != 4 or teacher.dim() != 4 or student.shape[:2] != teacher.shape[:2]:
+        raise ValueError(
+            f"feature_mse: student features {tuple(student.shape)} and teacher features {tuple(teacher.shape)} must "
+            "be (B, C, R, C') with the same batch and channels; set model.distill.teacher_channels to the teacher's "
+            "bev_channels"
+        )
+    s = student.float()
+    if s.shape[-2:] != teacher.shape[-2:]:
+        s = F.interpolate(s, size=teacher.shape[-2:], mode="bilinear", align_corners=False)
+    return F.mse_loss(s, teacher.detach().float())
+
+
+class DistillLoss(nn.Module):
+    """What a camera student learns from a frozen teacher, on top of its ``BEVLoss`` (docs/distillation.md).
+
+    ``loss_distill = feature_weight · feature_mse(adapted student features, teacher features)
+    + logit_weight · binary_kd(student seg logits, teacher seg logits, temperature)``. A weight of 0 leaves its term
+    out (and, for the features, the student's adapter unbuilt). ``teacher_channels`` is the width of the teacher's
+    BEV features (its ``model.lidar_net.bev_channels``): the student's 1×1 adapter maps to it, and the module is
+    built before the teacher is read (an evaluation of the student needs no teacher), so it is given here and
+    checked against the teacher when training starts. Holds no parameters.
+    """
+
+    def __init__(
+        self,
+        feature_weight: float = 1.0,
+        logit_weight: float = 1.0,
+        temperature: float = 2.0,
+        teacher_channels: int = 64,
+    ) -> None:
+        super().__init__()
+        for key, value in (("feature_weight", feature_weight), ("logit_weight", logit_weight)):
+            if not (math.isfinite(float(value)) and value >= 0):
+                raise ValueError(
+                    f"model.distill.{key} must be a finite number >= 0 (0 drops the term), got {value}"
+                )
+        if not (math.isfinite(float(temperature)) and temperature > 0):
+            raise ValueError(f"model.distill.temperature must be a finite number > 0, got {temperature}")
+        if isinstance(teacher_channels, bool) or int(teacher_channels) < 1:
+            raise ValueError(
+                f"model.distill.teacher_channels must be an integer >= 1 (the teacher's bev_channels), got "
+                f"{teacher_channels!r}"
+            )
+        if feature_weight == 0 and logit_weight == 0:
+            raise ValueError(
+                "model.distill.feature_weight and model.distill.logit_weight are both 0, so nothing is distilled: "
+                "set one of them > 0, or train without experiment=distill"
+            )
+        self.feature_weight = float(feature_weight)
+        self.logit_weight = float(logit_weight)
+        self.temperature = float(temperature)
+        self.teacher_channels = int(teacher_channels)
+
+    def extra_repr(self) -> str:
+        return (
+            f"feature_weight={self.feature_weight}, logit_weight={self.logit_weight}, "
+            f"temperature={self.temperature}, teacher_channels={self.teacher_channels}"
+        )
+
+    def forward(
+        self,
+        student: Mapping[str, Tensor],
+        teacher: Mapping[str, Tensor],
+        student_features: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        """dict(loss_distill, loss_kd_feature, loss_kd_logit) from the student's outputs (``seg``, optional
+        ``mask``: coarse/fine training predicts only sampled cells) and adapted ``student_features``, and the
+        teacher's outputs (``seg``, ``features``)."""
+        zero = student["seg"].new_zeros((), dtype=torch.float32)
+        feature, logit = zero, zero
+        if self.logit_weight > 0:
+            logit = binary_kd(student["seg"], teacher["seg"], self.temperature, mask=student.get("mask"))
+        if self.feature_weight > 0:
+            if student_features is None or "features" not in teacher:
+                raise ValueError(
+                    "DistillLoss: model.distill.feature_weight > 0 needs the student's adapted BEV features and the "
+                    "teacher's `features` output; set model.distill.feature_weight=0 to distil the logits only"
+                )
+            feature = feature_mse(student_features, teacher["features"])
+        return {
+            "loss_distill": self.feature_weight * feature + self.logit_weight * logit,
+            "loss_kd_feature": feature.detach(),
+            "loss_kd_logit": logit.detach(),
+        }

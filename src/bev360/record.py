@@ -7,6 +7,10 @@ reading results never loads torch, Lightning or Hydra.
 Schema versions:
 
 - **1**, the current one: the fields of :class:`RunRecord`, with ``"schema_version": 1`` first in the file.
+  ``split_frames`` and ``val_source`` were added within version 1: new optional fields change what no existing
+  field means, so older version-1 files read unchanged, with ``split_frames`` empty and ``val_source`` null
+  (those runs validated on the held-out test block, as ``val_source: test_block`` says), and an older bev360
+  keeps the two keys of a newer file among the unknown ones.
 - **0**: files written before the version key existed. They hold the same fields, so they read unchanged, as
   version 0 (``read_record(path, legacy=False)`` refuses them instead). Writing always stamps the current
   version, so a version-0 record written back becomes version 1.
@@ -36,6 +40,8 @@ SCHEMA_VERSION = 1
 LEGACY_VERSION = 0
 #: Where the headline figures of a record come from.
 STAGES = ("val", "test")
+#: The splits whose frames a record counts (``split_frames``).
+SPLITS = ("train", "val", "test")
 #: IoU fields, by the side of the square around the car in metres.
 IOU_FIELDS = ("iou_100", "iou_50", "iou_20")
 #: The numbers that score a run (the sweep stores them as each trial's user attributes).
@@ -108,6 +114,10 @@ class RunRecord:
     # Every logged metric of each stage, without its "val/" or "test/" prefix (empty when the stage did not run).
     val: dict[str, float] = _kind("metrics", {})
     test: dict[str, float] = _kind("metrics", {})
+    # The data's splits: frames per split ({"train": n, "val": n, "test": n}) and where validation came from
+    # (data.val_source: "train_holdout" or "test_block", docs/validation.md); empty / null in older records.
+    split_frames: dict[str, int] = _kind("splits", {})
+    val_source: str | None = _kind("str")
     # The model.
     sampler: str | None = _kind("str")
     backbone: str | None = _kind("str")
@@ -257,6 +267,21 @@ def _integer(name: str, value: Any) -> int:
 
 def _checked(name: str, kind: str, value: Any) -> Any:
     """``value`` of field ``name`` checked as ``kind`` and normalised; None passes (but not for mappings)."""
+    if kind == "splits":
+        if value is None:
+            return {}
+        if not isinstance(value, Mapping):
+            raise RecordError(
+                f"`{name}` must be an object of split name → frame count, got {_json_type(value)}"
+            )
+        unknown = sorted(str(k) for k in value if k not in SPLITS)
+        if unknown:
+            raise RecordError(f"`{name}` names splits {unknown}; the splits are {', '.join(SPLITS)}")
+        counts = {str(k): _integer(f"{name}.{k}", v) for k, v in value.items()}
+        negative = sorted(k for k, v in counts.items() if v < 0)
+        if negative:
+            raise RecordError(f"`{name}.{negative[0]}` must be a frame count ≥ 0, got {counts[negative[0]]}")
+        return counts
     if kind == "metrics":
         if value is None:
             return {}

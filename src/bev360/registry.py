@@ -68,6 +68,12 @@ _OWN = (
     "bev360.study.pruning.TrialPruning",
     "bev360.geometry.BEVGrid",
     "bev360.geometry.DualFisheyeCamera",
+    # LiDAR-teacher distillation (docs/distillation.md)
+    "bev360.distill.LidarTeacherModule",
+    "bev360.distill.DistillModule",
+    "bev360.models.lidar.LidarBEVNet",
+    "bev360.models.lidar.PillarEncoder",
+    "bev360.losses.DistillLoss",
 )
 
 #: Third-party families: (namespace module, base class path); every public subclass in the namespace is registered.

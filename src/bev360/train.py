@@ -97,7 +97,14 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         test_metrics = float_metrics(trainer.callback_metrics)
 
     record = run_summary(
-        cfg, model, trainer, val_metrics, test_metrics, time.perf_counter() - start, checkpoints=paths
+        cfg,
+        model,
+        trainer,
+        val_metrics,
+        test_metrics,
+        time.perf_counter() - start,
+        checkpoints=paths,
+        splits=split_fields(datamodule),
     )
     assert record.metrics_json is not None  # run_summary always sets it
     write_metrics(record.metrics_json, record)
@@ -142,6 +149,13 @@ def publish_wandb_summary(loggers: list, record: RunRecord) -> None:
             logger.experiment.summary.update(values)
 
 
+def split_fields(datamodule: Any) -> dict[str, Any]:
+    """The run record's ``split_frames`` and ``val_source`` from a data module that has them (ours), else none."""
+    if not hasattr(datamodule, "split_frames"):
+        return {}
+    return {"split_frames": datamodule.split_frames(), "val_source": datamodule.val_source}
+
+
 def run_summary(
     cfg: DictConfig,
     model: L.LightningModule,
@@ -150,10 +164,12 @@ def run_summary(
     test: dict[str, float],
     wall_time_s: float,
     checkpoints: Mapping[str, str | None] | None = None,
+    splits: Mapping[str, Any] | None = None,
 ) -> RunRecord:
     """The run record (metrics.json) of one run: headline IoUs (test if run, else last validation), provenance.
 
-    ``checkpoints`` holds the ``checkpoint`` (last) and ``best_checkpoint`` paths of the fit, if any.
+    ``checkpoints`` holds the ``checkpoint`` (last) and ``best_checkpoint`` paths of the fit, if any; ``splits``
+    the ``split_frames`` and ``val_source`` fields (``split_fields``).
     """
     stage = "test" if test else "val"
     source = test if test else val
@@ -178,6 +194,7 @@ def run_summary(
         eff_score=source.get(f"{stage}/eff_score"),
         val={k.removeprefix("val/"): v for k, v in val.items() if k.startswith("val/")},
         test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
+        **dict(splits or {}),
         **model_fields(model, choices, OmegaConf.select(cfg, "compat.name")),
         neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         seed=cfg.get("seed"),
@@ -195,6 +212,8 @@ def run_summary(
         best_checkpoint=best,
         metrics_json=str(Path(output_dir) / METRICS_FILE),
         bev_picture=str(picture) if picture is not None else None,
+        # fields a model adds beyond the schema, e.g. a distilled student's `teacher` (bev360.distill)
+        extra=dict(getattr(model, "record_extra", None) or {}),
     )
 
 

@@ -10,6 +10,10 @@ from bev360.data import Dur360BEVDataModule, layout
 from bev360.data.errors import DatasetLayoutError
 from helpers.data import write_dataset
 
+#: These loader tests read the split pickle's blocks as they are: 5 training frames leave no room to carve a
+#: validation block (tests/data/test_val_split.py covers data.val_source=train_holdout).
+TEST_BLOCK = {"val_source": "test_block"}
+
 
 @pytest.fixture
 def root(tmp_path):
@@ -21,16 +25,16 @@ def _stems(loader):
 
 
 def test_loaders_cover_splits_in_order(root):
-    dm = Dur360BEVDataModule(root, batch_size=2, shuffle_train=False)
+    dm = Dur360BEVDataModule(root, batch_size=2, shuffle_train=False, **TEST_BLOCK)
     dm.setup("fit")
     assert _stems(dm.val_dataloader()) == [layout.stem(k) for k in (5, 6, 7)]
     assert _stems(dm.train_dataloader()) == [layout.stem(k) for k in range(5)]
     dm.setup("test")
-    assert _stems(dm.test_dataloader()) == _stems(dm.val_dataloader())
+    assert _stems(dm.test_dataloader()) == _stems(dm.val_dataloader())  # test_block: val is the test block
 
 
 def test_train_shuffles_and_drop_last(root):
-    dm = Dur360BEVDataModule(root, batch_size=2, drop_last=True)
+    dm = Dur360BEVDataModule(root, batch_size=2, drop_last=True, **TEST_BLOCK)
     dm.setup("fit")
     torch.manual_seed(0)
     orders = {tuple(_stems(dm.train_dataloader())) for _ in range(6)}
@@ -40,7 +44,9 @@ def test_train_shuffles_and_drop_last(root):
 
 
 def test_batches_with_worker_processes(root):
-    dm = Dur360BEVDataModule(root, batch_size=3, num_workers=2, persistent_workers=True, shuffle_train=False)
+    dm = Dur360BEVDataModule(
+        root, batch_size=3, num_workers=2, persistent_workers=True, shuffle_train=False, **TEST_BLOCK
+    )
     dm.setup("fit")
     loader = dm.train_dataloader()
     assert loader.persistent_workers
@@ -52,7 +58,7 @@ def test_batches_with_worker_processes(root):
 
 
 def test_persistent_workers_off_without_workers(root):
-    dm = Dur360BEVDataModule(root, num_workers=0, persistent_workers=True)
+    dm = Dur360BEVDataModule(root, num_workers=0, persistent_workers=True, **TEST_BLOCK)
     dm.setup("validate")
     assert dm.train_set is None
     assert not dm.val_dataloader().persistent_workers
@@ -60,7 +66,12 @@ def test_persistent_workers_off_without_workers(root):
 
 def test_dataset_options_are_forwarded(root):
     dm = Dur360BEVDataModule(
-        root, batch_size=1, target_mode="exact", image_size=[8, 16], classes=["vehicle", "pedestrian"]
+        root,
+        batch_size=1,
+        target_mode="exact",
+        image_size=[8, 16],
+        classes=["vehicle", "pedestrian"],
+        **TEST_BLOCK,
     )
     dm.setup("fit")
     batch = next(iter(dm.val_dataloader()))
@@ -93,7 +104,7 @@ def fake_generator(monkeypatch):
 
 def test_prepare_data_generates_synthetic_once(tmp_path, fake_generator):
     root = tmp_path / "synth"
-    dm = Dur360BEVDataModule(root, batch_size=2, synthetic={"frames": 5, "seed": 3})
+    dm = Dur360BEVDataModule(root, batch_size=2, synthetic={"frames": 5, "seed": 3}, **TEST_BLOCK)
     dm.prepare_data()
     assert fake_generator == [{"out": root, "frames": 5, "seed": 3, "lidar": False}]
     dm.prepare_data()  # the dataset now exists: not generated again

@@ -119,9 +119,10 @@ def test_datamodule_forwards_and_checks_label_limits(tmp_path: Path):
     layout.Layout(root).label_path(layout.stem(0)).write_text("Truck 4 2.5 40 10 -5 -0.4 0.25\n")
     with pytest.raises(ValueError, match=r"data\.label_limits has unknown key"):
         Dur360BEVDataModule(root, label_limits={"max_length": 50.0})
-    strict = Dur360BEVDataModule(root)
+    # one training frame: nothing to carve a validation block from, so the pickle's blocks as they are
+    strict = Dur360BEVDataModule(root, val_source="test_block")
     with pytest.raises(DatasetFormatError, match=r"0000000000\.txt, line 1: size l = 40\.0 m"):
         strict.setup("fit")
-    loose = Dur360BEVDataModule(root, label_limits={"max_size_m": 50.0})
+    loose = Dur360BEVDataModule(root, label_limits={"max_size_m": 50.0}, val_source="test_block")
     loose.setup("fit")
     assert loose.train_set is not None and loose.train_set.label_limits.max_size_m == 50.0

@@ -31,6 +31,9 @@ def fast_overrides(dataset: Path, output_dir: Path, log_dir: Path) -> list[str]:
         "data.num_workers=0",
         "data.pin_memory=false",
         "data.persistent_workers=false",
+        # 6 training frames are too few to carve a validation block with guard gaps from: validate on the held-out
+        # block, as the reference (tests/data/test_val_split.py covers data.val_source=train_holdout)
+        "data.val_source=test_block",
         *TINY_GRID,
         f"paths.output_dir={output_dir}",
         f"paths.log_dir={log_dir}",

@@ -19,9 +19,9 @@ from bev360.config import CONFIG_DIR
 from bev360.record import RunRecord, write_record
 
 
-def objective(gamma: float) -> float:
-    """The stand-in IoU: best at γ = 1.5."""
-    return 0.5 - 0.02 * (gamma - 1.5) ** 2
+def objective(gamma: float, seed: int = 0) -> float:
+    """The stand-in IoU: best at γ = 1.5, 0.01 higher per unit of seed (seed 0: the plain curve)."""
+    return 0.5 - 0.02 * (gamma - 1.5) ** 2 + 0.01 * seed
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
@@ -34,9 +34,12 @@ def main(cfg: DictConfig) -> float:
         f.write(f"{os.getpid()}\n")
     (out / "cmdline.txt").write_bytes(Path("/proc/self/cmdline").read_bytes().replace(b"\0", b" "))
     time.sleep(float(os.environ.get("FAKE_TRAIN_SLEEP", "0")))
-    if f"{gamma:g}" in os.environ.get("FAIL_GAMMAS", "").split(","):
+    seed = int(cfg.seed or 0)
+    if f"{gamma:g}" in os.environ.get("FAIL_GAMMAS", "").split(",") or str(seed) in os.environ.get(
+        "FAIL_SEEDS", ""
+    ).split(","):
         raise RuntimeError(f"CUDA out of memory (simulated) at gamma {gamma:g}")
-    iou = objective(gamma)
+    iou = objective(gamma, seed)
     from bev360.study.pruning import current_trial
 
     trial = current_trial()
@@ -58,6 +61,7 @@ def main(cfg: DictConfig) -> float:
                 eff_score=50 * iou,
                 stage="val",
                 gamma=gamma,
+                seed=seed,
             ),
         )
     return iou

@@ -203,6 +203,62 @@ def test_gamma_table_splits_only_on_fields_that_vary_within_a_model():
     assert table.cell(1.0, test_cfg, "iou_100").mean == pytest.approx(0.9)
 
 
+# Student t quantiles t(0.975, n − 1) from a printed table, so the tests do not check scipy against itself.
+T_975 = {2: 12.7062, 3: 4.3027, 4: 3.1824}
+
+
+def _interval(values):
+    """The 95 % interval of the mean of ``values`` (IoU fractions) as the report prints it, in percent."""
+    mean, std = statistics.fmean(values), statistics.stdev(values)
+    half = T_975[len(values)] * std / len(values) ** 0.5
+    return f"[{100 * (mean - half):.2f}, {100 * (mean + half):.2f}]"
+
+
+def test_cells_give_the_student_t_95_percent_interval_of_the_mean():
+    for values in ([0.30, 0.34], [0.30, 0.34, 0.35], [0.2, 0.25, 0.21, 0.3]):
+        cell = R.Cell.of(values)
+        n, std = len(values), statistics.stdev(values)
+        assert cell.n == n and cell.std == pytest.approx(std)
+        assert cell.ci == pytest.approx(T_975[n] * std / n**0.5, rel=1e-4)
+        assert cell.interval() == pytest.approx((cell.mean - cell.ci, cell.mean + cell.ci))
+        assert cell.interval_percent() == _interval(values)
+    single = R.Cell.of([0.3])
+    assert single.std is None and single.ci is None and single.interval() is None
+    assert single.summary() == "30.00"  # one run: no spread, no interval
+    table = R.gamma_table([_run(None, gamma=1.0, seed=s, iou_100=v) for s, v in ((0, 0.30), (1, 0.34))])
+    assert f"32.00 ± 2.83 (n=2) {_interval([0.30, 0.34])}" in table.to_text()
+    assert table.rows()[0]["dense · r18 IoU_100"]["ci"] == pytest.approx(
+        table.cell(1.0, table.configs[0], "iou_100").interval()
+    )
+
+
+def test_val_and_test_sections_are_aggregated_side_by_side_per_grid_point():
+    runs = [
+        _run(None, gamma=g, seed=s, val={"iou_100": v, "iou_50": v + 0.1}, test={"iou_100": t, "loss": 0.5})
+        for g, s, v, t in ((1.0, 0, 0.30, 0.28), (1.0, 1, 0.34, 0.31), (2.0, 0, 0.20, 0.22))
+    ]
+    runs.append(_run(None, gamma=2.0, seed=1))  # a run without sections (e.g. a trial's attributes alone)
+    table = R.gamma_table(runs)
+    (config,) = table.configs
+    assert table.points() == [(1.0, config), (2.0, config)] and table.seeds[(2.0, config)] == [0, 1]
+    val, test = (
+        table.stage_cell(1.0, config, "val", "iou_100"),
+        table.stage_cell(1.0, config, "test", "iou_100"),
+    )
+    assert (val.n, val.mean, val.std) == (
+        2,
+        pytest.approx(0.32),
+        pytest.approx(statistics.stdev([0.30, 0.34])),
+    )
+    assert (test.n, test.mean) == (2, pytest.approx(0.295))
+    assert table.stage_cell(1.0, config, "test", "iou_50") is None  # no run's test section has it
+    assert table.stage_cell(2.0, config, "val", "iou_100").n == 1
+    text = table.stages_text()
+    assert "val IoU_100" in text and "test IoU_100" in text
+    assert f"32.00 ± 2.83 (n=2) {_interval([0.30, 0.34])}" in text
+    assert f"29.50 ± 2.12 (n=2) {_interval([0.28, 0.31])}" in text
+
+
 def test_efficiency_table_and_best_runs():
     runs = [
         _run(None, sampler="dense", params_m=42.0, gamma=g, seed=s, iou_100=iou)
@@ -283,6 +339,28 @@ def test_gamma_plot_draws_one_point_per_gamma_and_configuration():
         R.gamma_plot_svg(table, "iou_10")
 
 
+def test_gamma_plot_error_bars_are_the_95_percent_interval(tmp_path):
+    runs = [
+        _run(None, gamma=g, seed=s, iou_100=v)
+        for g, s, v in ((0.0, 0, 0.30), (0.0, 1, 0.34), (1.0, 0, 0.40), (1.0, 1, 0.41), (2.0, 0, 0.2))
+    ]
+    table = R.gamma_table(runs)
+    svg = str(R.gamma_plot_svg(table, "iou_100"))
+    group = re.search(r'<g id="gamma-iou_100-e0">(.*?)</g>', svg, re.S)
+    assert group, "no error bars drawn"
+    bars = [
+        abs(float(a) - float(b)) for a, b in re.findall(r"M [\d.]+ ([\d.]+)\s+L [\d.]+ ([\d.]+)", group[1])
+    ]
+    assert len(bars) == 2  # γ = 2 has one run: no interval, no bar
+    (config,) = table.configs
+    ci = [table.cell(g, config, "iou_100").ci for g in (0.0, 1.0)]
+    # in SVG units each bar spans the interval's 2·ci on the same y scale
+    assert bars[0] / bars[1] == pytest.approx(ci[0] / ci[1], rel=1e-3)
+    ys = sorted(y for _, y in _points(svg).points["gamma-iou_100"]["gamma-iou_100-s0"])
+    scale = (ys[-1] - ys[0]) / (0.405 - 0.2)  # px per IoU unit, from the points at γ = 1 and γ = 2
+    assert bars[0] == pytest.approx(2 * ci[0] * scale, rel=1e-3)
+
+
 def test_plots_without_data_say_so():
     table = R.gamma_table([_run(None, iou_100=0.3)])  # γ not recorded
     assert "no runs with a recorded γ" in R.gamma_plot_svg(table, "iou_50")
@@ -358,6 +436,88 @@ def test_trial_fields_come_from_params_by_their_exact_config_key(tmp_path):
         )
     )
     assert {t["trial"]: t["gamma"] for t in R.collect_trials(url, "p")} == {0: 1.5, 1: None}
+
+
+def _seeded_study(tmp_path, results_by_gamma, name="seeded"):
+    """A study as the sweeper writes it with ``hydra.sweeper.seeds``: per trial the mean value and attrs, and
+    each seed's result in ``seed_results``."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url = f"sqlite:///{tmp_path / 'seeded.db'}"
+    study = optuna.create_study(study_name=name, storage=url, direction="maximize", load_if_exists=True)
+    dist = {"model.loss.gamma": optuna.distributions.FloatDistribution(0.0, 5.0)}
+    for gamma, ious in results_by_gamma.items():
+        results = [
+            {
+                "seed": s,
+                "value": iou,
+                "iou_100": iou,
+                "iou_50": iou + 0.1,
+                "iou_20": iou + 0.2,
+                "params_m": 2.0,
+            }
+            for s, iou in enumerate(ious)
+        ]
+        attrs = {
+            "seed_results": results,
+            "iou_100": statistics.fmean(ious),
+            "iou_100_std": statistics.stdev(ious),
+            "sampler": "dense",
+            "backbone": "r18",
+            "stage": "val",
+        }
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"model.loss.gamma": gamma},
+                distributions=dist,
+                value=statistics.fmean(ious),
+                user_attrs=attrs,
+            )
+        )
+    return url
+
+
+def test_a_seeded_trial_gives_one_record_per_seed_and_the_page_its_mean_std_and_interval(tmp_path, capsys):
+    url = _seeded_study(tmp_path, {1.0: [0.30, 0.34, 0.35], 2.0: [0.40, 0.42]})
+    trials, (summary,) = R.collect_studies(url, "seeded")
+    assert [(t["gamma"], t["seed"], t["iou_100"]) for t in trials] == [
+        (1.0, 0, 0.30), (1.0, 1, 0.34), (1.0, 2, 0.35), (2.0, 0, 0.40), (2.0, 1, 0.42)
+    ]  # fmt: skip
+    assert [t["value"] for t in trials[:3]] == [0.30, 0.34, 0.35]
+    assert all(t["trial_value"] == pytest.approx(0.33) for t in trials[:3])
+    assert trials[0]["source"] == "optuna:seeded/trial 0 seed 0"
+    assert "seed_results" not in trials[0] and "iou_100_std" not in trials[0]
+    assert summary["reported"] == 2  # trials, not seeds
+    table = R.gamma_table(trials)
+    cell = table.cell(1.0, table.configs[0], "iou_100")
+    assert (cell.n, cell.mean) == (3, pytest.approx(0.33)) and table.seeds[(1.0, table.configs[0])] == [
+        0,
+        1,
+        2,
+    ]
+    page = R.render_html([], trials, tmp_path / "r.html", studies=[summary]).read_text()
+    assert 'data-count="trials">2<' in page
+    for ious in ([0.30, 0.34, 0.35], [0.40, 0.42]):
+        mean, std = statistics.fmean(ious), statistics.stdev(ious)
+        assert f"{100 * mean:.2f} ± {100 * std:.2f} (n={len(ious)})<br>" in page
+        assert f"95 % CI {_interval(ious)}</span>" in page
+    assert main(["--storage", url, "--out", str(tmp_path / "cli.html")]) == 0
+    assert "0 runs, 2 trials" in capsys.readouterr().out
+
+
+def test_a_trial_with_malformed_seed_results_is_skipped_and_named(tmp_path):
+    import optuna
+
+    url = _seeded_study(tmp_path, {1.0: [0.3, 0.4]})
+    study = optuna.load_study(study_name="seeded", storage=url)
+    study.add_trial(
+        optuna.trial.create_trial(value=0.3, user_attrs={"seed_results": "0.3,0.4", "iou_100": 0.3})
+    )
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning, match="seed_results"):
+        trials, _ = R.collect_studies(url, "seeded", issues)
+    assert len(trials) == 2 and [i["path"] for i in issues] == ["optuna:seeded/trial 1"]
 
 
 def test_run_records_of_every_schema_version_are_read_and_newer_ones_skipped(tmp_path):
@@ -450,6 +610,77 @@ def test_render_html_is_self_contained(tmp_path):
     # Four inline SVGs share one document: every id they refer to is defined exactly once.
     refs = set(re.findall(r'href="#([^"]+)"', page)) | set(re.findall(r"url\(#([^)]+)\)", page))
     assert refs and all(page.count(f' id="{ref}"') == 1 for ref in refs)
+
+
+def test_page_shows_mean_std_interval_and_val_beside_test(tmp_path):
+    runs = [
+        _run(None, gamma=1.0, seed=s, iou_100=v, stage="val", val={"iou_100": v}, test={"iou_100": t})
+        for s, v, t in ((0, 0.30, 0.26), (1, 0.34, 0.27), (2, 0.35, 0.31))
+    ]
+    page = R.render_html(runs, [], tmp_path / "page.html").read_text()
+    gamma = re.search(r'<table class="gamma">.*?</table>', page, re.S)[0]
+    mean, std = statistics.fmean([0.30, 0.34, 0.35]), statistics.stdev([0.30, 0.34, 0.35])
+    assert f'data-n="3">{100 * mean:.2f} ± {100 * std:.2f} (n=3)<br>' in gamma
+    assert f"95 % CI {_interval([0.30, 0.34, 0.35])}" in gamma
+    stages = re.search(r'<table class="stages">.*?</table>', page, re.S)[0]
+    (row,) = re.findall(r'<tr data-point="dense · r18 γ=1">(.*?)</tr>', stages, re.S)
+    assert "0, 1, 2 (n=3)" in row
+    cells = re.findall(r"<td[^>]*>(.*?)</td>", row, re.S)[2:]  # after the configuration and the seeds
+    assert len(cells) == 6  # val IoU_100/50/20, then test IoU_100/50/20
+    assert cells[0].startswith(f"{100 * mean:.2f} ± {100 * std:.2f} (n=3)") and cells[1] == "–"
+    test_ious = [0.26, 0.27, 0.31]
+    assert cells[3].startswith(
+        f"{100 * statistics.fmean(test_ious):.2f} ± {100 * statistics.stdev(test_ious):.2f}"
+    )
+    assert _interval(test_ious) in cells[3]
+
+
+@pytest.mark.slow
+def test_a_two_seed_grid_reports_the_mean_and_std_of_its_records(tmp_path, tiny_dataset):
+    """The γ grid (sweeps/gamma_grid.yaml) with `seed=0,1`, two γ values, debug=smoke on the tiny set: each run
+    records its seed, and the report aggregates the runs that differ only in seed."""
+    from bev360.record import read_record
+    from helpers.config import TINY_GRID
+
+    cmd = [
+        sys.executable,
+        "-m",
+        "bev360.train",
+        "--config-dir",
+        str(REPO / "sweeps"),
+        "--config-name",
+        "gamma_grid",
+    ]
+    cmd += ["debug=smoke", f"data.root={tiny_dataset}", "data.synthetic=null", "data.image_size=[64,128]"]
+    cmd += ["data.val_source=test_block", *TINY_GRID, f"paths.log_dir={tmp_path}", "~logger"]
+    cmd += ["model.loss.gamma=0,2", "seed=0,1"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    files = sorted((tmp_path / "gamma_grid" / "multiruns").glob("*/*/metrics.json"))
+    records = [read_record(f, legacy=False) for f in files]
+    assert sorted((r.gamma, r.seed) for r in records) == [(0.0, 0), (0.0, 1), (2.0, 0), (2.0, 1)]
+    runs = R.collect_runs(tmp_path)
+    table = R.gamma_table(runs)
+    (config,) = table.configs  # the seeds are one configuration, not two
+    assert table.gammas == [0.0, 2.0]
+    page = R.render_html(runs, [], tmp_path / "index.html").read_text()
+    for gamma in (0.0, 2.0):
+        mine = [r for r in records if r.gamma == gamma]
+        assert sorted(table.seeds[(gamma, config)]) == [0, 1]
+        for key in R.IOU_KEYS:
+            values = [getattr(r, key) for r in mine]
+            cell = table.cell(gamma, config, key)
+            assert cell.n == 2
+            assert cell.mean == pytest.approx(statistics.fmean(values))
+            assert cell.std == pytest.approx(statistics.stdev(values))
+            assert cell.ci == pytest.approx(T_975[2] * statistics.stdev(values) / 2**0.5, rel=1e-4)
+            for stage in ("val", "test"):
+                section = [getattr(r, stage)[key] for r in mine]
+                assert table.stage_cell(gamma, config, stage, key).mean == pytest.approx(
+                    statistics.fmean(section)
+                )
+        ious = [r.iou_100 for r in mine]
+        assert f"{100 * statistics.fmean(ious):.2f} ± {100 * statistics.stdev(ious):.2f} (n=2)" in page
 
 
 def test_values_from_records_are_escaped_in_the_page(tmp_path):

@@ -7,6 +7,7 @@ since a ``tests/hydra_plugins`` folder would put a second ``hydra_plugins`` pack
 from __future__ import annotations
 
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -125,6 +126,125 @@ def test_unreadable_run_record_keeps_a_finished_trial_and_says_why(tmp_path, fau
     reason = "malformed JSON" if fault == "1" else "cannot read the file"
     assert reason in trial.user_attrs["record_error"]
     assert "trial 0 is complete" in proc.stdout + proc.stderr  # and the sweep's log says so
+
+
+# ------------------------------------------------------------------------------------ seeds per trial
+SEEDS = ["hydra.sweeper.seeds=[0,1]"]
+
+
+def test_seeded_trials_tell_the_mean_keep_each_seed_and_resume_to_n_trials(tmp_path):
+    first = run_study(tmp_path, "hydra.sweeper.n_trials=2", *SEEDS, *NO_PRUNING)
+    assert first.returncode == 0, first.stderr[-3000:]
+    second = run_study(tmp_path, "hydra.sweeper.n_trials=3", *SEEDS, *NO_PRUNING)
+    assert second.returncode == 0, second.stderr[-3000:]
+    study = load(tmp_path)
+    done = finished(study)
+    assert [t.params["model.loss.gamma"] for t in done] == ENQUEUED[:3]  # the second call ran one more trial
+    assert study.user_attrs["seeds"] == [0, 1]
+    for t in done:
+        gamma, trial_dir = (
+            t.params["model.loss.gamma"],
+            tmp_path / "logs" / "optuna" / "s" / f"trial_{t.number}",
+        )
+        assert t.state == TrialState.COMPLETE and t.user_attrs["run_dir"] == str(trial_dir)
+        results = t.user_attrs["seed_results"]
+        assert [r["seed"] for r in results] == [0, 1]
+        records = {}
+        for r in results:
+            # each seed is its own job, run once, with its own record in trial_<n>/seed_<s>/
+            assert r["run_dir"] == str(trial_dir / f"seed_{r['seed']}")
+            assert (trial_dir / f"seed_{r['seed']}" / "calls.txt").read_text().count("\n") == 1
+            records[r["seed"]] = read_record(Path(r["run_dir"]) / "metrics.json")
+            assert records[r["seed"]].seed == r["seed"]
+            assert r["value"] == pytest.approx(objective(gamma, r["seed"]))
+            for key in ("iou_100", "iou_50", "iou_20", "eff_score", "params_m"):
+                assert r[key] == getattr(records[r["seed"]], key)
+        # Optuna's value is the mean objective; the attributes hold the means and the spread over the seeds
+        assert t.value == pytest.approx((objective(gamma, 0) + objective(gamma, 1)) / 2)
+        ious = [records[s].iou_100 for s in (0, 1)]
+        assert t.user_attrs["iou_100"] == pytest.approx(statistics.fmean(ious))
+        assert t.user_attrs["iou_100_std"] == pytest.approx(statistics.stdev(ious))
+        assert t.user_attrs["value_std"] == pytest.approx(statistics.stdev(r["value"] for r in results))
+        assert t.user_attrs["iou_100_std"] == pytest.approx(0.01 / 2**0.5)  # two seeds 0.01 apart
+    row = trial_rows(study)[0]
+    # the trial table's row: the mean, over how many seeds, and the spread
+    assert row["n_seeds"] == 2 and row["value"] == pytest.approx(done[0].value)
+    assert row["iou_100_std"] == pytest.approx(done[0].user_attrs["iou_100_std"])
+
+
+def test_a_failed_seed_fails_its_trial_with_the_seeds_error_and_keeps_the_others(tmp_path):
+    proc = run_study(
+        tmp_path, "hydra.sweeper.n_trials=1", "hydra.sweeper.max_failures=1", *SEEDS, *NO_PRUNING,
+        env={"FAIL_SEEDS": "1"},
+    )  # fmt: skip
+    assert proc.returncode != 0 and "holds 0 of 1 finished trials" in proc.stderr
+    trial = load(tmp_path).trials[0]
+    assert trial.state == TrialState.FAIL
+    assert trial.user_attrs["error"] == "seed 1: RuntimeError: CUDA out of memory (simulated) at gamma 0"
+    (kept,) = trial.user_attrs["seed_results"]  # seed 0 finished before seed 1 failed
+    assert kept["seed"] == 0 and kept["value"] == pytest.approx(objective(0.0, 0))
+    assert "iou_100_std" not in trial.user_attrs
+
+
+def test_a_pruned_first_seed_prunes_the_trial_and_runs_no_other_seed(tmp_path):
+    pruner = ["hydra.sweeper.pruner.n_startup_trials=1", "hydra.sweeper.pruner.n_warmup_steps=0"]
+    proc = run_study(tmp_path, "hydra.sweeper.n_trials=2", *SEEDS, *pruner)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "the pruner judges the first seed's job (seed 0) alone" in proc.stdout + proc.stderr
+    first, second = load(tmp_path).trials[:2]
+    assert (first.state, second.state) == (TrialState.COMPLETE, TrialState.PRUNED)
+    assert second.intermediate_values == {0: pytest.approx(objective(5.0, 0))}
+    trial_dir = tmp_path / "logs" / "optuna" / "s" / f"trial_{second.number}"
+    assert (trial_dir / "seed_0").is_dir() and not (trial_dir / "seed_1").exists()
+
+
+def _sweeper(**kwargs):
+    from hydra_plugins.bev360_optuna_sweeper.sweeper import OptunaSweeper
+
+    base = dict(
+        study_name="s", storage=None, direction="maximize", n_trials=1, params=None, enqueue=[], workers=1,
+        timeout=None, max_failures=None, worker=False, sampler=None, pruner=None,
+    )  # fmt: skip
+    return OptunaSweeper(**{**base, **kwargs})
+
+
+@pytest.mark.parametrize(
+    ("seeds", "message"),
+    [([], " is empty"), ([0, 1, 0], r" lists \[0\] more than once"), ([0, "1"], " must list integers")],
+)
+def test_bad_seed_lists_are_refused_naming_the_key(seeds, message):
+    with pytest.raises(ValueError, match=rf"^hydra\.sweeper\.seeds{message}"):
+        _sweeper(seeds=seeds)
+
+
+@pytest.mark.parametrize("arguments", [["seed=3"], ["seed=range(0,3)"]], ids=["fixed", "searched"])
+def test_a_seed_override_beside_seeds_is_refused(arguments):
+    from bev360.study import SearchSpace
+
+    space = SearchSpace.parse({"model.loss.gamma": "interval(0.0, 5.0)"}, arguments)
+    with pytest.raises(ValueError, match=r"`seed` is .*hydra\.sweeper\.seeds=\[0, 1\].*drop one"):
+        _sweeper(seeds=[0, 1])._check_seeds(space)
+
+
+def test_later_seeds_drop_the_pruning_callback_and_get_their_own_folder():
+    from hydra import compose, initialize_config_dir
+
+    from bev360.config import CONFIG_DIR
+    from bev360.study.pruning import TrialPruning
+    from bev360.study.trials import TRIAL_PRUNING_TARGET
+
+    assert TRIAL_PRUNING_TARGET == f"{TrialPruning.__module__}.{TrialPruning.__qualname__}"
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["hparams_search=gamma_optuna"], return_hydra_config=True)
+    sweeper = _sweeper(seeds=[4, 7])
+    sweeper.config = cfg
+    subdir = "hydra.sweep.subdir=trial_${hydra.job.num}"
+    assert sweeper._seed_overrides(4, first=True) == ["seed=4", f"{subdir}/seed_4"]
+    assert sweeper._seed_overrides(7, first=False) == [
+        "seed=7",
+        f"{subdir}/seed_7",
+        "~callbacks.optuna_pruning",
+    ]
 
 
 def orphan_in(study, gamma, lease_file, pid):
@@ -354,6 +474,7 @@ def test_storage_password_stays_out_of_argv_logs_configs_records_and_report(tmp_
 def test_real_study_of_two_smoke_trials_resumes_to_three(tmp_path, tiny_dataset):
     """The acceptance command: `bev360.train hparams_search=gamma_optuna debug=smoke`, 2 trials, then 3."""
     data = [f"data.root={tiny_dataset}", "data.synthetic=null", "data.image_size=[64,128]"]
+    data += ["data.val_source=test_block"]  # 6 training frames: too few to carve a validation block from
     grid = ["grid.rows=40", "grid.cols=40", "grid.resolution=2.5", "model.sampler.bev_channels=32"]
     for n in (2, 3):
         proc = run_study(

@@ -1,8 +1,18 @@
-"""Lightning datamodule over a Dur360BEV root: the split pickle's train / held-out blocks and their loaders.
+"""Lightning datamodule over a Dur360BEV root: the train / val / test splits and their loaders.
 
-The reference calls its only held-out block ``test_indices`` and evaluates on it
-(docs/reference.md#split-pickle-and-sensor-metadata, #evaluation-run); here it is the ``val`` split, served by
-both ``val_dataloader`` and ``test_dataloader``.
+The split pickle holds two blocks, ``train_indices`` and the held-out ``test_indices``, and the reference both
+validates and evaluates on the held-out one (docs/reference.md#split-pickle-and-sensor-metadata,
+#evaluation-run). Anything chosen on validation (the best checkpoint, the pruner's verdicts, a swept γ) would
+then be chosen on the figure finally reported. ``val_source`` says where validation comes from
+(docs/validation.md):
+
+* ``train_holdout`` (the default, ``compat=clean``): ``val`` is ``val_fraction`` of the training frames in
+  ``val_blocks`` evenly spaced contiguous blocks, ``train`` the other training frames less ``val_guard`` frames
+  either side of each block, ``test`` the held-out block (``bev360.data.dataset.carve_splits``);
+* ``test_block`` (``compat=paper``, the reference protocol): ``val`` and ``test`` are both the held-out block,
+  ``train`` every training frame.
+
+``test_dataloader`` always serves the held-out block.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from lightning.pytorch.utilities.seed import isolate_rng
@@ -21,7 +32,8 @@ from torch.utils.data import RandomSampler, Sampler
 from torchdata.stateful_dataloader import StatefulDataLoader
 
 from bev360.data import layout
-from bev360.data.dataset import Dur360BEVDataset, collate_bev
+from bev360.data.dataset import Dur360BEVDataset, carve_splits, check_val_options, collate_bev
+from bev360.data.lidar import lidar_root_problem, synthetic_lidar_missing
 from bev360.data.targets import check_class_map
 from bev360.geometry.grid import BEVGrid
 
@@ -127,7 +139,11 @@ class _TimeoutNamingIterator:
 
 
 class Dur360BEVDataModule(L.LightningDataModule):
-    """Train and validation loaders of one dataset root; can generate a synthetic root on first use."""
+    """Train, validation and test loaders of one dataset root; can generate a synthetic root on first use.
+
+    ``val_source``, ``val_fraction``, ``val_blocks`` and ``val_guard`` choose the validation frames (module
+    docstring, docs/validation.md); ``split_stems()`` names the frames of each split.
+    """
 
     def __init__(
         self,
@@ -148,6 +164,11 @@ class Dur360BEVDataModule(L.LightningDataModule):
         class_map: Mapping[str, str | None] | None = None,
         label_limits: layout.LabelLimits | Mapping[str, float] | None = None,
         timeout: float = DEFAULT_TIMEOUT_S,
+        load_lidar: bool = False,
+        val_source: str = "train_holdout",
+        val_fraction: float = 0.1,
+        val_blocks: int = 4,
+        val_guard: int = 15,
     ) -> None:
         super().__init__()
         if batch_size <= 0:
@@ -164,6 +185,8 @@ class Dur360BEVDataModule(L.LightningDataModule):
                 f"data.timeout={timeout!r}: must be a number of seconds >= 0 (how long a loader waits for a "
                 "worker's batch; 0: no limit)"
             )
+        # checked here, so a bad data.val_* value fails when the config is instantiated, before any data is read
+        check_val_options(val_source, val_fraction, val_blocks, val_guard)
         if synthetic is not None and not isinstance(synthetic, Mapping):
             raise TypeError(
                 f"synthetic must be a mapping of generate() arguments or None, got {type(synthetic).__name__}"
@@ -179,6 +202,10 @@ class Dur360BEVDataModule(L.LightningDataModule):
         self.shuffle_train = bool(shuffle_train)
         self.drop_last = bool(drop_last)
         self.synthetic = None if synthetic is None else dict(synthetic)
+        self.val_source = str(val_source)
+        self.val_fraction = float(val_fraction)
+        self.val_blocks = int(val_blocks)
+        self.val_guard = int(val_guard)
         self.dataset_kwargs: dict[str, Any] = {
             "version": version,
             "target_mode": target_mode,
@@ -189,15 +216,23 @@ class Dur360BEVDataModule(L.LightningDataModule):
             # checked here, so a bad data.class_map or data.label_limits fails when the config is instantiated
             "class_map": check_class_map(class_map),
             "label_limits": layout.LabelLimits.of(label_limits),
+            # LiDAR sweeps only when a model reads them (bev360.data.lidar, docs/distillation.md)
+            "load_lidar": bool(load_lidar),
         }
         self.train_set: Dur360BEVDataset | None = None
         self.val_set: Dur360BEVDataset | None = None
+        self.test_set: Dur360BEVDataset | None = None
+        #: Frame indices of each split (``split_indices``), computed once.
+        self._splits: dict[str, np.ndarray] | None = None
+        self._stems: list[str] = []
         #: The train loader's position from a mid-epoch checkpoint, applied to the next train loader built.
         self._train_loader_state: dict[str, Any] | None = None
 
     def prepare_data(self) -> None:
         """Generate the synthetic dataset into ``root`` when asked to and nothing is there yet."""
-        if self.synthetic is None or _is_dataset(self.root, self.version):
+        if self.synthetic is None or (
+            _is_dataset(self.root, self.version) and not synthetic_lidar_missing(self.root, self.synthetic)
+        ):
             return
         tree = layout.Layout(self.root)
         ours = [tree.modality_dir(m) for m in layout.MODALITIES] + [tree.metadata_dir()]
@@ -212,12 +247,55 @@ class Dur360BEVDataModule(L.LightningDataModule):
 
         synthetic.generate(out=self.root, **self.synthetic)
 
+    def split_indices(self) -> dict[str, np.ndarray]:
+        """``{"train", "val", "test"}`` → frame indices (positions in the sorted stem list), from the split pickle.
+
+        Computed once per data module (the carving is deterministic, so every process of a DDP run gets the same).
+        """
+        if self._splits is None:
+            # a missing or broken tree is named before the pickle is read
+            self._stems = layout.check_layout(self.root, self.version)
+            split = layout.read_split(layout.Layout(self.root).split_path(self.version))
+            self._splits = carve_splits(
+                split["train_indices"],
+                split["test_indices"],
+                val_source=self.val_source,
+                val_fraction=self.val_fraction,
+                val_blocks=self.val_blocks,
+                val_guard=self.val_guard,
+            )
+        return self._splits
+
+    def split_stems(self) -> dict[str, list[str]]:
+        """``{"train": [...], "val": [...], "test": [...]}``: the frame stems of each split, in frame order.
+
+        ``train`` shares no frame with ``val`` or ``test``; under ``train_holdout`` ``val`` and ``test`` share none
+        either, under ``test_block`` they are the same block.
+        """
+        splits = self.split_indices()
+        return {name: [self._stems[int(i)] for i in idx] for name, idx in splits.items()}
+
+    def split_frames(self) -> dict[str, int]:
+        """Frames per split, ``{"train": n, "val": n, "test": n}`` (what the run record keeps)."""
+        return {name: int(idx.size) for name, idx in self.split_indices().items()}
+
+    def _dataset(self, split: str) -> Dur360BEVDataset:
+        return Dur360BEVDataset(
+            self.root, split=split, indices=self.split_indices()[split], **self.dataset_kwargs
+        )
+
     def setup(self, stage: str | None = None) -> None:
-        """Build the datasets the stage needs (``fit``: train + val; ``validate``/``test``/``predict``: val)."""
+        """Build the datasets the stage needs: ``fit``: train + val; ``validate``: val; ``test``/``predict``: test."""
+        if self.dataset_kwargs["load_lidar"]:
+            problem = lidar_root_problem(self.root, self.version, self.synthetic)
+            if problem is not None:
+                raise layout.DatasetLayoutError(problem, self.root, hint=False)
         if stage in (None, "fit") and self.train_set is None:
-            self.train_set = Dur360BEVDataset(self.root, split="train", **self.dataset_kwargs)
-        if self.val_set is None:
-            self.val_set = Dur360BEVDataset(self.root, split="val", **self.dataset_kwargs)
+            self.train_set = self._dataset("train")
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._dataset("val")
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._dataset("test")
 
     def _loader(self, dataset: Dur360BEVDataset | None, train: bool) -> BEVDataLoader:
         if dataset is None:
@@ -258,7 +336,7 @@ class Dur360BEVDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> BEVDataLoader:
-        """Shuffled (by default) loader over ``train_indices``; checkpoints keep its position within the epoch."""
+        """Shuffled (by default) loader over the ``train`` split; checkpoints keep its position within the epoch."""
         loader = self._loader(self.train_set, train=True)
         if self._train_loader_state is not None:
             trainer = self.trainer
@@ -304,13 +382,13 @@ class Dur360BEVDataModule(L.LightningDataModule):
         self._train_loader_state = dict(state) if isinstance(state, Mapping) else None
 
     def val_dataloader(self) -> BEVDataLoader:
-        """In-order loader over the held-out block (``test_indices``); under DDP split across ranks unpadded."""
+        """In-order loader over the ``val`` split (``val_source``); under DDP split across ranks unpadded."""
         return self._loader(self.val_set, train=False)
 
     def test_dataloader(self) -> BEVDataLoader:
-        """Same as ``val_dataloader`` (unpadded under DDP too): the reference has a single held-out block."""
-        return self._loader(self.val_set, train=False)
+        """In-order loader over the held-out block (``test_indices``); under DDP split across ranks unpadded."""
+        return self._loader(self.test_set, train=False)
 
     def predict_dataloader(self) -> BEVDataLoader:
         """In-order loader over the held-out block."""
-        return self._loader(self.val_set, train=False)
+        return self._loader(self.test_set, train=False)

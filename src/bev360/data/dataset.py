@@ -43,10 +43,109 @@ from bev360.data.targets import (
 )
 from bev360.geometry.grid import BEVGrid
 
-SPLITS = ("train", "val", "all")
-#: The reference calls the held-out block ``test_indices``; it is the validation set
-#: (docs/reference.md#split-pickle-and-sensor-metadata).
-_SPLIT_KEY = {"train": "train_indices", "val": "test_indices"}
+SPLITS = ("train", "val", "test", "all")
+#: The split pickle's blocks. The reference calls its only held-out block ``test_indices`` and validates on it
+#: (docs/reference.md#split-pickle-and-sensor-metadata), so without explicit ``indices`` the ``val`` split is that
+#: block, as is ``test``; the data module carves a validation set apart from it (``carve_splits``).
+_SPLIT_KEY = {"train": "train_indices", "val": "test_indices", "test": "test_indices"}
+
+#: Where the validation frames come from (``data.val_source``): ``train_holdout`` carves blocks out of the
+#: training frames (docs/validation.md); ``test_block`` validates on the held-out test block, as the reference.
+VAL_SOURCES = ("train_holdout", "test_block")
+
+
+def carve_splits(
+    train_indices: np.ndarray,
+    test_indices: np.ndarray,
+    val_source: str = "train_holdout",
+    val_fraction: float = 0.1,
+    val_blocks: int = 4,
+    val_guard: int = 15,
+) -> dict[str, np.ndarray]:
+    """The ``train`` / ``val`` / ``test`` frame indices of a split pickle's two blocks (docs/validation.md).
+
+    ``test`` is always the held-out block (``test_indices``). Under ``test_block`` (the reference protocol) ``val``
+    is that same block and ``train`` every training frame. Under ``train_holdout`` ``val`` is
+    ``round(val_fraction × training frames)`` frames (at least one) in ``min(val_blocks, that count)`` contiguous
+    blocks of equal size (±1), and ``train`` the rest of the training frames less a guard of ``val_guard`` frames
+    either side of every val block:
+
+    * The blocks are evenly spaced over the sorted training frames: block ``j`` of ``k`` is centred on position
+      ``(j + ½) · n / k``. No random generator is involved, so the same pickle always gives the same split.
+    * A block is a run of consecutive frame numbers: one that would reach across a gap in the training frames
+      (the held-out block sits between training frames) is slid into the stretch that holds its centre, so it
+      is never two pieces either side of the test block (unless that stretch is too short to hold it).
+    * Neighbouring frames of a drive show almost the same scene, so a training frame next to a val frame would
+      leak it; every training frame within ``val_guard`` frame numbers of a val frame is dropped from ``train``
+      (it is in no split).
+
+    Raises ValueError naming ``data.val_source`` / ``data.val_fraction`` / ``data.val_blocks`` /
+    ``data.val_guard`` for a bad value, or for a carving that leaves no training frame.
+    """
+    train = np.asarray(train_indices, dtype=np.int64).reshape(-1)
+    test = np.asarray(test_indices, dtype=np.int64).reshape(-1)
+    check_val_options(val_source, val_fraction, val_blocks, val_guard)
+    if val_source == "test_block":
+        return {"train": train, "val": test, "test": test}
+    n = int(train.size)
+    n_val = max(1, round(float(val_fraction) * n))
+    if n == 0 or n_val >= n:
+        raise ValueError(
+            f"data.val_fraction={val_fraction!r}: {n} training frame(s) cannot give {n_val} validation frame(s) "
+            "and keep any for training; lower data.val_fraction, or validate on the held-out block with "
+            "data.val_source=test_block (for very small sets)"
+        )
+    k = min(int(val_blocks), n_val)
+    sizes = [n_val // k + (1 if j < n_val % k else 0) for j in range(k)]
+    # Stretches of consecutive frame numbers, as [start, end) positions in `train`.
+    breaks = np.flatnonzero(np.diff(train) != 1) + 1
+    stretch_starts = np.concatenate(([0], breaks))
+    stretch_ends = np.concatenate((breaks, [n]))
+    is_val = np.zeros(n, dtype=bool)
+    for j, size in enumerate(sizes):
+        centre = (2 * j + 1) * n / (2 * k)
+        start = min(max(round(centre - size / 2), 0), n - size)
+        s = int(np.searchsorted(stretch_ends, int(centre), side="right"))
+        lo, hi = int(stretch_starts[s]), int(stretch_ends[s])
+        if hi - lo >= size:  # keep the block inside the stretch of its centre
+            start = min(max(start, lo), hi - size)
+        is_val[start : start + size] = True
+    val = train[is_val]
+    # Distance of each training frame to the nearest val frame, in frame numbers.
+    right = np.searchsorted(val, train).clip(max=val.size - 1)
+    left = (right - 1).clip(min=0)
+    distance = np.minimum(np.abs(train - val[right]), np.abs(train - val[left]))
+    kept = train[~is_val & (distance > int(val_guard))]
+    if kept.size == 0:
+        raise ValueError(
+            f"data.val_guard={val_guard!r}: the guard gaps around the {k} validation block(s) leave none of the "
+            f"{n} training frames; lower data.val_guard or data.val_fraction, or use data.val_source=test_block"
+        )
+    return {"train": kept, "val": val, "test": test}
+
+
+def check_val_options(val_source: Any, val_fraction: Any, val_blocks: Any, val_guard: Any) -> None:
+    """Refuse a bad ``data.val_source`` / ``val_fraction`` / ``val_blocks`` / ``val_guard``, naming the key."""
+    if val_source not in VAL_SOURCES:
+        raise ValueError(
+            f"data.val_source={val_source!r}: expected one of {', '.join(VAL_SOURCES)} (train_holdout: validate "
+            "on blocks carved from the training frames; test_block: on the held-out test block, as the reference)"
+        )
+    if (
+        isinstance(val_fraction, bool)
+        or not isinstance(val_fraction, (int, float))
+        or not 0.0 < float(val_fraction) <= 0.5
+    ):
+        raise ValueError(
+            f"data.val_fraction={val_fraction!r}: must be a fraction of the training frames in (0, 0.5], "
+            "e.g. data.val_fraction=0.1"
+        )
+    for key, value, least, meaning in (
+        ("val_blocks", val_blocks, 1, "how many contiguous validation blocks"),
+        ("val_guard", val_guard, 0, "frames dropped from training either side of each validation block"),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise ValueError(f"data.{key}={value!r}: must be a whole number >= {least} ({meaning})")
 
 
 def _as_grid(grid: BEVGrid | Mapping[str, Any] | None) -> BEVGrid:
@@ -81,6 +180,9 @@ class Dur360BEVDataset(Dataset):
     items it loaded, so pair it with ``persistent_workers``. Items share their cached tensors: do not modify
     them in place.
 
+    ``indices`` (positions in the sorted stem list) replaces the split pickle's block: the data module passes its
+    carved ``train`` / ``val`` frames (``carve_splits``), and ``split`` then only names them in messages.
+
     ``class_map`` (label name → class group or None; default ``targets.DEFAULT_CLASS_MAP``) and ``label_limits``
     (``layout.LabelLimits`` or a mapping of its fields) are the config's ``data.class_map`` and
     ``data.label_limits``. After construction ``class_counts`` holds the objects per label name in the split and
@@ -101,6 +203,7 @@ class Dur360BEVDataset(Dataset):
         cache: bool = False,
         class_map: ClassMap | None = None,
         label_limits: layout.LabelLimits | Mapping[str, Any] | None = None,
+        indices: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
@@ -130,9 +233,17 @@ class Dur360BEVDataset(Dataset):
             version,
             require_lidar=self.load_lidar,
             require_oxts=self.load_oxts,
-            require_split=split != "all",
+            require_split=split != "all" and indices is None,
         )
-        if split == "all":
+        if indices is not None:
+            # the data module's carved split (carve_splits); `split` only names it
+            self.indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+            if self.indices.size and (self.indices.min() < 0 or self.indices.max() >= len(self.stems)):
+                raise ValueError(
+                    f"indices of the {split!r} split run from {int(self.indices.min())} to "
+                    f"{int(self.indices.max())}, outside the {len(self.stems)} frames of {self.layout.root}"
+                )
+        elif split == "all":
             self.indices = np.arange(len(self.stems), dtype=np.int64)
         else:
             split_path = self.layout.split_path(version)

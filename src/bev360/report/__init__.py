@@ -1,7 +1,8 @@
 """IoU-per-range report: finished runs (``metrics.json``) and Optuna trials → one self-contained HTML page.
 
 The page holds the focal-loss γ sweep per sampler × backbone (the paper's Table II: IoU_100/50/20 against γ, as
-line plots and a table, mean ± std over seeds), the efficiency score against parameters (Table III), the best
+line plots with 95 % interval error bars and a table, mean ± std and the Student-t 95 % interval over seeds), the
+records' val and test sections side by side per grid point, the efficiency score against parameters (Table III), the best
 runs by IoU_100, sample BEV pictures and the files that were skipped. It works offline: inline CSS, Matplotlib
 figures as inline SVG, a few lines of inline script, pictures as base64 PNG data URIs.
 
@@ -17,7 +18,13 @@ which is plotly.js inlined to keep the page one offline file (Matplotlib 3.11, P
 adds little here: every plotted value is also in the tables below the plots.
 """
 
-from bev360.report.page import PICTURE_MAX_SIDE, gamma_plots_html, gamma_table_html, render_html
+from bev360.report.page import (
+    PICTURE_MAX_SIDE,
+    gamma_plots_html,
+    gamma_table_html,
+    render_html,
+    stages_table_html,
+)
 from bev360.report.plots import efficiency_plot_svg, gamma_plot_svg
 from bev360.report.records import (
     IOU_KEYS,
@@ -32,8 +39,10 @@ from bev360.report.records import (
     unique_records,
 )
 from bev360.report.tables import (
+    CONFIDENCE,
     CONFIG_FIELDS,
     RANGE_LABELS,
+    STAGE_SECTIONS,
     Cell,
     GammaTable,
     best_runs,
@@ -43,10 +52,12 @@ from bev360.report.tables import (
 )
 
 __all__ = [
+    "CONFIDENCE",
     "CONFIG_FIELDS",
     "IOU_KEYS",
     "PICTURE_MAX_SIDE",
     "RANGE_LABELS",
+    "STAGE_SECTIONS",
     "Cell",
     "GammaTable",
     "ReportWarning",
@@ -65,6 +76,7 @@ __all__ = [
     "redact",
     "render_html",
     "row_label",
+    "stages_table_html",
     "storage_url",
     "unique_records",
 ]

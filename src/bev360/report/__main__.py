@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import bev360.report
-from bev360.report.page import DEFAULT_TITLE, render_html
+from bev360.report.page import DEFAULT_TITLE, count_trials, render_html
 from bev360.report.records import collect_runs, collect_studies
 
 DEFAULT_RUNS_DIR = "logs"
@@ -101,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs, trials, args.out, studies=studies, issues=issues, top_k=args.top_k, title=args.title
     )
     skipped = sum(1 for i in issues if i["kind"] == "skipped")
-    print(f"report: {path} ({len(runs)} runs, {len(trials)} trials, {skipped} skipped files)")
+    print(f"report: {path} ({len(runs)} runs, {count_trials(trials)} trials, {skipped} skipped files)")
     return 0
 
 

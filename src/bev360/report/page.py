@@ -17,7 +17,15 @@ from markupsafe import Markup
 
 from bev360.report.plots import efficiency_plot_svg, gamma_plot_svg
 from bev360.report.records import IOU_KEYS, note, unique_records
-from bev360.report.tables import RANGE_LABELS, GammaTable, best_runs, efficiency_table, gamma_table, row_label
+from bev360.report.tables import (
+    RANGE_LABELS,
+    STAGE_SECTIONS,
+    GammaTable,
+    best_runs,
+    efficiency_table,
+    gamma_table,
+    row_label,
+)
 
 PICTURE_MAX_SIDE = 256
 DEFAULT_TITLE = "bev360 — IoU per range"
@@ -106,6 +114,23 @@ def gamma_table_html(table: GammaTable) -> Markup:
     return _macro("gamma_table", [table.config_labels[c] for c in table.configs], rows)
 
 
+def stages_table_html(table: GammaTable) -> Markup:
+    """The ``val`` and ``test`` sections of the records side by side per grid point (configuration × γ), with the
+    seeds each point holds."""
+    rows = []
+    for g, c in table.points():
+        cells = [table.stage_cell(g, c, stage, k) for stage in STAGE_SECTIONS for k in IOU_KEYS]
+        rows.append(
+            {
+                "config": table.config_labels[c],
+                "gamma": row_label(g),
+                "seeds": [fmt(s) for s in table.seeds[(g, c)]],
+                "cells": cells,
+            }
+        )
+    return _macro("stages_table", STAGE_SECTIONS, rows)
+
+
 def gamma_plots_html(table: GammaTable) -> Markup:
     """The three IoU-against-γ plots (100, 50, 20 m) side by side, as an HTML fragment."""
     return _macro("plots", [gamma_plot_svg(table, k) for k in IOU_KEYS])
@@ -161,6 +186,11 @@ def _recorded(records: Sequence[Mapping[str, Any]], key: str) -> str:
     return ", ".join(found or ["not recorded"]) + (f" ({unknown} without)" if found and unknown else "")
 
 
+def count_trials(trials: Sequence[Mapping[str, Any]]) -> int:
+    """How many trials the trial records are: a trial run over several seeds gives one record per seed."""
+    return len({(t.get("storage"), t.get("study"), t.get("trial")) for t in trials})
+
+
 def _where(record: Mapping[str, Any]) -> str:
     return str(record.get("source") if record.get("origin") == "trial" else record.get("run_dir"))
 
@@ -200,7 +230,7 @@ def render_html(
             title=title,
             generated=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             n_runs=len(runs),
-            n_trials=len(trials),
+            n_trials=count_trials(trials),
             n_configs=len(table.configs),
             n_skipped=sum(1 for i in issue_list if i["kind"] == "skipped"),
             studies=studies,
@@ -209,6 +239,7 @@ def render_html(
             compats=_recorded(records, "compat"),
             gamma_plots=gamma_plots_html(table) if records else None,
             gamma_table=gamma_table_html(table) if records else None,
+            stages_table=stages_table_html(table) if records else None,
             efficiency_plot=efficiency_plot_svg(records) if records else None,
             efficiency_rows=efficiency_table(records),
             top_k=top_k,

@@ -3,7 +3,8 @@
 Each function returns one ``<svg class="plot" data-plot=NAME>`` element, ready to sit in the page or in a
 notebook cell (``IPython.display.SVG``). Text stays text (``svg.fonttype: none``) and every id inside a figure
 is salted with its name, so several figures can share one HTML document without their ids colliding.
-The points of configuration ``i`` sit in the group ``<g id="NAME-s<i>">``, one ``<use>`` each.
+The points of configuration ``i`` sit in the group ``<g id="NAME-s<i>">``, one ``<use>`` each, and the error
+bars of the γ plots (95 % intervals of the mean) in ``<g id="NAME-e<i>">``, one path each.
 """
 
 from __future__ import annotations
@@ -78,7 +79,9 @@ def _empty(name: str, title: str, message: str) -> Markup:
 
 
 def gamma_plot_svg(table: GammaTable, key: str = "iou_100") -> Markup:
-    """An SVG line plot of one range's IoU (%) against γ, a line per configuration, ±std error bars."""
+    """An SVG line plot of one range's IoU (%) against γ, a line per configuration; the error bars are the 95 %
+    interval of the mean over seeds (Student t, ``Cell.ci``), the figure's question being whether a γ effect
+    exceeds seed noise."""
     if key not in IOU_KEYS:
         raise ValueError(f"gamma_plot_svg: key must be one of {IOU_KEYS}, got {key!r}")
     name, title = f"gamma-{key}", f"{RANGE_LABELS[key]} against focal-loss γ"
@@ -98,7 +101,7 @@ def gamma_plot_svg(table: GammaTable, key: str = "iou_100") -> Markup:
             drawn = ax.errorbar(
                 [g for g, _ in points],
                 [100 * cell.mean for _, cell in points],
-                yerr=[float("nan") if cell.std is None else 100 * cell.std for _, cell in points],
+                yerr=[float("nan") if cell.ci is None else 100 * cell.ci for _, cell in points],
                 color=colour(i),
                 marker="o",
                 markersize=5,
@@ -108,7 +111,9 @@ def gamma_plot_svg(table: GammaTable, key: str = "iou_100") -> Markup:
                 label=_plain(table.config_labels[c]),
             )
             drawn.lines[0].set_gid(f"{name}-s{i}")
-        ax.set(title=title, xlabel="focal-loss γ", ylabel=f"{RANGE_LABELS[key]} (%)")
+            for bars in drawn.lines[2]:  # the interval bars, findable per configuration in the SVG too
+                bars.set_gid(f"{name}-e{i}")
+        ax.set(title=title, xlabel="focal-loss γ", ylabel=f"{RANGE_LABELS[key]} (%), mean and 95 % interval")
         fig.legend(loc="outside lower center")
         return _svg(fig, name, title)
 

@@ -164,10 +164,51 @@ def redact(url: str) -> str:
     return display_url(url)
 
 
-def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -> dict[str, Any] | None:
+#: Attributes of a trial run over several seeds (``hydra.sweeper.seeds``) that describe the trial as a whole: its
+#: means over the seeds, their spread and the trial's folder. Each seed's record takes its own values instead.
+SEEDED_TRIAL_ATTRS = frozenset(
+    {"seed_results", "run_dir", "iou_100", "iou_50", "iou_20", "eff_score", "params_m"}
+)
+
+
+def _trial_records(trial: Any, study: str, url: str, issues: list[dict] | None) -> list[dict[str, Any]]:
+    """One record per COMPLETE trial, or, for a trial run over several seeds, one per seed (its ``seed_results``),
+    so the tables aggregate seeds of a study's trial as they aggregate the seeds of a grid."""
+    results = trial.user_attrs.get("seed_results")
+    if results is None:
+        record = _trial_record(trial, study, url, issues, dict(trial.user_attrs), trial.value)
+        return [] if record is None else [record]
     where = f"optuna:{study}/trial {trial.number}"
+    if not isinstance(results, list) or not all(isinstance(r, Mapping) for r in results):
+        note(issues, where, "seed_results is not a list of per-seed results; the sweeper writes one per seed")
+        return []
+    shared = {
+        k: v for k, v in trial.user_attrs.items() if k not in SEEDED_TRIAL_ATTRS and not k.endswith("_std")
+    }
+    records = []
+    for result in results:
+        attrs = {**shared, **{k: v for k, v in result.items() if k != "value"}}
+        record = _trial_record(
+            trial, study, url, issues, attrs, result.get("value"), f"{where} seed {result.get('seed')}"
+        )
+        if record is not None:
+            record["trial_value"] = trial.value  # the mean over the seeds, as Optuna holds it
+            records.append(record)
+    return records
+
+
+def _trial_record(
+    trial: Any,
+    study: str,
+    url: str,
+    issues: list[dict] | None,
+    attrs: Mapping[str, Any],
+    value: Any,
+    where: str | None = None,
+) -> dict[str, Any] | None:
+    where = where or f"optuna:{study}/trial {trial.number}"
     raw: dict[str, Any] = {}
-    run_dir = trial.user_attrs.get("run_dir")
+    run_dir = attrs.get("run_dir")
     if isinstance(run_dir, str) and (Path(run_dir) / METRICS_FILE).is_file():
         # The run's own record fills in what the trial did not store (sampler, backbone, picture, …). A bad one
         # is passed over: the trial's attributes stand alone, and collect_runs lists the file when it scans it.
@@ -175,18 +216,18 @@ def _trial_record(trial: Any, study: str, url: str, issues: list[dict] | None) -
             raw.update(read_record(Path(run_dir) / METRICS_FILE).to_dict())
         except RecordError:
             pass
-    for name, value in trial.params.items():
+    for name, param in trial.params.items():
         # Only parameters whose config key sets a record field ("model.loss.gamma" → gamma), by exact name.
         if name in PARAM_FIELDS:
-            raw[PARAM_FIELDS[name]] = value
-    raw.update(trial.user_attrs)
+            raw[PARAM_FIELDS[name]] = param
+    raw.update(attrs)
     try:
         record = _finished(RunRecord.from_dict(raw, source=where), where)
     except RecordError as err:
         note(issues, where, err.reason)
         return None
     record.update(
-        origin="trial", source=where, study=study, storage=redact(url), trial=trial.number, value=trial.value
+        origin="trial", source=where, study=study, storage=redact(url), trial=trial.number, value=value
     )
     _check_eff_score(record, where, issues)
     _resolve_picture(record, Path(run_dir) if isinstance(run_dir, str) else None)
@@ -201,6 +242,9 @@ def collect_studies(
     timeout: float | None = None,
 ) -> tuple[list[dict], list[dict]]:
     """COMPLETE trials of one study (or every study in ``storage``) as records, and one summary per study.
+
+    A trial run over several seeds gives one record per seed (``seed`` set, ``value`` that seed's objective,
+    ``trial_value`` the trial's mean); the summary's ``reported`` counts trials.
 
     A storage that cannot be read (corrupt, locked for longer than ``timeout`` s, unreachable) raises
     ``bev360.study.StorageError``, which names it.
@@ -243,12 +287,12 @@ def _collect_studies(
                     {"path": f"optuna:{name}/trial {t.number}", "reason": reason, "kind": "failed trial"}
                 )
         kept = [
-            r
+            records
             for t in frozen
             if t.state == optuna.trial.TrialState.COMPLETE
-            and (r := _trial_record(t, name, url, issues)) is not None
+            and (records := _trial_records(t, name, url, issues))
         ]
-        trials.extend(kept)
+        trials.extend(r for records in kept for r in records)
         summaries.append(
             {
                 "study": name,

@@ -1,8 +1,10 @@
-"""The report's tables as data: Table II (IoU per range against γ, mean ± std over seeds), Table III (the
-efficiency score at each configuration's best γ) and the best runs. Turning them into HTML is ``page``'s job."""
+"""The report's tables as data: Table II (IoU per range against γ, mean ± std and the 95 % interval over seeds,
+with validation beside test per grid point), Table III (the efficiency score at each configuration's best γ) and
+the best runs. Turning them into HTML is ``page``'s job."""
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -10,6 +12,10 @@ from typing import Any
 
 from bev360.report.records import IOU_KEYS, efficiency
 
+#: The confidence of the interval each cell gives for the mean over seeds (Student t, n − 1 degrees of freedom).
+CONFIDENCE = 0.95
+#: The record sections shown side by side per grid point (``val`` and ``test`` metrics of ``metrics.json``).
+STAGE_SECTIONS = ("val", "test")
 RANGE_LABELS = {"iou_100": "IoU_100", "iou_50": "IoU_50", "iou_20": "IoU_20"}
 #: Fields that tell configurations apart in the tables; the last three only label a column when they vary.
 CONFIG_FIELDS = ("sampler", "backbone", "experiment", "stage", "compat")
@@ -17,18 +23,28 @@ CONFIG_FIELDS = ("sampler", "backbone", "experiment", "stage", "compat")
 
 @dataclass(frozen=True)
 class Cell:
-    """Mean and sample standard deviation (None for a single run) of one metric over repeated runs."""
+    """Mean and sample standard deviation (None for a single run) of one metric over repeated runs, and the
+    half-width of the :data:`CONFIDENCE` interval of the mean (Student t with n − 1 degrees of freedom: a few
+    seeds give a wide interval, which is the point; None for a single run)."""
 
     mean: float
     std: float | None
     n: int
+    ci: float | None = None
 
     @classmethod
     def of(cls, values: Sequence[float]) -> Cell:
         """Aggregate the given values."""
-        return cls(
-            statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else None, len(values)
-        )
+        from scipy import stats  # loaded with the first aggregate, not with every import of the report
+
+        n = len(values)
+        std = statistics.stdev(values) if n > 1 else None
+        ci = None if std is None else float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1)) * std / math.sqrt(n)
+        return cls(statistics.fmean(values), std, n, ci)
+
+    def interval(self) -> tuple[float, float] | None:
+        """The :data:`CONFIDENCE` interval of the mean as (low, high), or None for a single run."""
+        return None if self.ci is None else (self.mean - self.ci, self.mean + self.ci)
 
     def percent(self) -> str:
         """``41.23 ± 0.52`` in percent (IoU) with the count when more than one run."""
@@ -36,6 +52,15 @@ class Cell:
         if self.std is not None:
             text += f" ± {100 * self.std:.2f}"
         return text + (f" (n={self.n})" if self.n > 1 else "")
+
+    def interval_percent(self) -> str:
+        """The interval in percent, ``[40.05, 42.41]``, or an empty string for a single run."""
+        bounds = self.interval()
+        return "" if bounds is None else f"[{100 * bounds[0]:.2f}, {100 * bounds[1]:.2f}]"
+
+    def summary(self) -> str:
+        """:meth:`percent` followed by the interval: ``41.23 ± 0.52 (n=3) [40.05, 42.41]``."""
+        return f"{self.percent()} {self.interval_percent()}".rstrip()
 
 
 def _row_key(r: Mapping[str, Any]) -> float | str:
@@ -93,10 +118,20 @@ class GammaTable:
     fields: tuple[str, ...] = CONFIG_FIELDS[:2]  # what each configuration tuple holds
     cells: dict[tuple, Cell] = field(default_factory=dict)  # (γ row, config, iou key) → Cell
     seeds: dict[tuple, list] = field(default_factory=dict)  # (γ row, config) → seeds of the runs
+    #: (γ row, config, "val" or "test", iou key) → Cell, from the records' ``val`` / ``test`` sections
+    stage_cells: dict[tuple, Cell] = field(default_factory=dict)
 
     def cell(self, gamma: float | str, config: tuple, key: str) -> Cell | None:
         """The aggregate for one γ row, configuration and range, or None when no run has it."""
         return self.cells.get((gamma, config, key))
+
+    def stage_cell(self, gamma: float | str, config: tuple, stage: str, key: str) -> Cell | None:
+        """The aggregate of one grid point's ``stage`` section (``val`` or ``test``) for one range, or None."""
+        return self.stage_cells.get((gamma, config, stage, key))
+
+    def points(self) -> list[tuple[float | str, tuple]]:
+        """The grid points with runs, (γ row, configuration), by configuration then γ."""
+        return [(g, c) for c in self.configs for g in self.gammas if (g, c) in self.seeds]
 
     def best(self, config: tuple, key: str) -> float | None:
         """The highest mean of one configuration and range over the γ rows, or None without runs."""
@@ -108,7 +143,7 @@ class GammaTable:
         return ["γ"] + [f"{self.config_labels[c]} {RANGE_LABELS[k]}" for c in self.configs for k in IOU_KEYS]
 
     def rows(self) -> list[dict[str, Any]]:
-        """One dict per γ row: ``γ`` and, per column, ``{"mean", "std", "n"}`` or None."""
+        """One dict per γ row: ``γ`` and, per column, ``{"mean", "std", "n", "ci"}`` or None."""
         out = []
         for g in self.gammas:
             row: dict[str, Any] = {"γ": row_label(g)}
@@ -116,7 +151,9 @@ class GammaTable:
                 for k in IOU_KEYS:
                     cell = self.cell(g, c, k)
                     row[f"{self.config_labels[c]} {RANGE_LABELS[k]}"] = (
-                        None if cell is None else {"mean": cell.mean, "std": cell.std, "n": cell.n}
+                        None
+                        if cell is None
+                        else {"mean": cell.mean, "std": cell.std, "n": cell.n, "ci": cell.interval()}
                     )
             out.append(row)
         return out
@@ -127,7 +164,7 @@ class GammaTable:
         body = [
             [row_label(g)]
             + [
-                (cell.percent() if (cell := self.cell(g, c, k)) else "–")
+                (cell.summary() if (cell := self.cell(g, c, k)) else "–")
                 for c in self.configs
                 for k in IOU_KEYS
             ]
@@ -135,7 +172,28 @@ class GammaTable:
         ]
         widths = [max(len(line[i]) for line in [header, *body]) for i in range(len(header))]
         lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths)) for line in [header, *body]]
-        return "IoU (%) per range against focal-loss γ\n" + "\n".join(lines)
+        return (
+            f"IoU (%) per range against focal-loss γ, mean ± std (n) [{100 * CONFIDENCE:g} % interval]\n"
+            + "\n".join(lines)
+        )
+
+    def stages_text(self) -> str:
+        """Validation beside test per grid point, as aligned plain text, IoU in percent."""
+        header = ["configuration", "γ", "seeds"] + [
+            f"{stage} {RANGE_LABELS[k]}" for stage in STAGE_SECTIONS for k in IOU_KEYS
+        ]
+        body = [
+            [self.config_labels[c], row_label(g), ", ".join(str(s) for s in self.seeds[(g, c)])]
+            + [
+                (cell.summary() if (cell := self.stage_cell(g, c, stage, k)) else "–")
+                for stage in STAGE_SECTIONS
+                for k in IOU_KEYS
+            ]
+            for g, c in self.points()
+        ]
+        widths = [max(len(line[i]) for line in [header, *body]) for i in range(len(header))]
+        lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths)) for line in [header, *body]]
+        return "IoU (%) of the val and test sections per grid point\n" + "\n".join(lines)
 
     def __repr__(self) -> str:
         return self.to_text()
@@ -169,6 +227,12 @@ def gamma_table(runs: Sequence[Mapping[str, Any]]) -> GammaTable:
             values = [m[k] for m in members if m.get(k) is not None]
             if values:
                 table.cells[(g, c, k)] = Cell.of(values)
+            for stage in STAGE_SECTIONS:
+                # Each run's own section of that stage (empty when the stage did not run, or for a trial whose
+                # run record was not read).
+                values = [m[stage][k] for m in members if k in (m.get(stage) or {})]
+                if values:
+                    table.stage_cells[(g, c, stage, k)] = Cell.of(values)
     return table
 
 

@@ -7,11 +7,13 @@ import copy
 import fcntl
 import os
 import socket
+import statistics
 import uuid
 import warnings
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import optuna
 from optuna.storages import RetryHeartbeatStaleTrialCallback
@@ -26,6 +28,40 @@ FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 def finished_trials(study: optuna.Study) -> list[FrozenTrial]:
     """The trials that count towards ``n_trials`` (complete or pruned), by number."""
     return sorted(study.get_trials(deepcopy=False, states=FINISHED), key=lambda t: t.number)
+
+
+#: The ``_target_`` of the pruning callback (``bev360.study.pruning.TrialPruning``), named here so the sweeper can
+#: find its config node without importing Lightning.
+TRIAL_PRUNING_TARGET = "bev360.study.pruning.TrialPruning"
+
+#: The run record fields a trial run over several seeds (``hydra.sweeper.seeds``) averages into its attributes.
+SEED_FIELDS = ("iou_100", "iou_50", "iou_20", "eff_score", "params_m")
+
+
+@dataclass
+class JobResult:
+    """What one job of a trial came to, as the sweeper judges it: complete (with its objective), pruned, or fail
+    (with the error text). A plain module's class: Hydra loads the sweeper's module outside ``sys.modules``."""
+
+    outcome: Literal["complete", "pruned", "fail"]
+    run_dir: Path | None = None
+    value: float | None = None
+    error: str | None = None
+    headline: dict[str, Any] = field(default_factory=dict)  # the run record's score fields and stage
+    record_error: str | None = None  # why the run record could not be read, for a complete job
+
+
+def seed_statistics(results: Sequence[Mapping[str, Any]]) -> dict[str, tuple[float, float | None]]:
+    """Mean and sample standard deviation (None for one seed) over the seeds' ``results`` of each of ``value``
+    and :data:`SEED_FIELDS` that every result holds (a seed whose run record was unreadable has none)."""
+    out: dict[str, tuple[float, float | None]] = {}
+    for key in ("value", *SEED_FIELDS):
+        values = [r.get(key) for r in results]
+        if not values or any(v is None for v in values):
+            continue
+        numbers = [float(v) for v in values if v is not None]
+        out[key] = (statistics.fmean(numbers), statistics.stdev(numbers) if len(numbers) > 1 else None)
+    return out
 
 
 def enqueue_missing(study: optuna.Study, points: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -197,6 +233,10 @@ def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
     for t in trials:
         row: dict[str, Any] = {"trial": t.number, "state": t.state.name, **t.params, "value": t.value}
         row.update({k: t.user_attrs.get(k) for k in ("iou_100", "iou_50", "iou_20", "run_dir", "error")})
+        seeds = t.user_attrs.get("seed_results")
+        # A trial run over several seeds (hydra.sweeper.seeds): its value and IoUs are means over n_seeds.
+        row["n_seeds"] = len(seeds) if isinstance(seeds, list) else None
+        row["iou_100_std"] = t.user_attrs.get("iou_100_std")
         if t.state == TrialState.FAIL and t.number in retried:
             row["error"] = (
                 f"{row['error'] or 'worker stopped (no heartbeat)'}; queued again as trial {retried[t.number]}"
@@ -216,12 +256,15 @@ def print_study(study: optuna.Study, storage: str, metric: str) -> None:
     rows = trial_rows(study)
     names = sorted({k for t in study.get_trials(deepcopy=False) for k in t.params})
     shown = display_url(storage)  # never a password (README "Sweeps and dashboards")
+    seeded = any(row["n_seeds"] for row in rows)  # columns for the spread over seeds, when there is one
     table = Table(title=f"study {study.study_name} ({shown})")
-    for col in ("trial", "state", *names, metric, "iou_100", "iou_50", "iou_20", "error"):
+    spread = ("seeds", "iou_100_std") if seeded else ()
+    for col in ("trial", "state", *names, metric, "iou_100", *spread, "iou_50", "iou_20", "error"):
         table.add_column(col, justify="right" if col not in ("state", "error") else "left")
     for row in rows:
-        cells = [row["trial"], row["state"], *(row.get(n) for n in names), row["value"]]
-        cells += [row["iou_100"], row["iou_50"], row["iou_20"], (row["error"] or "")[:60] or None]
+        cells = [row["trial"], row["state"], *(row.get(n) for n in names), row["value"], row["iou_100"]]
+        cells += [row["n_seeds"], row["iou_100_std"]] if seeded else []
+        cells += [row["iou_50"], row["iou_20"], (row["error"] or "")[:60] or None]
         table.add_row(*(fmt(c) for c in cells))
     console = Console()
     console.print(table)

@@ -28,6 +28,10 @@ class OptunaSweeperConf:
     workers: int = 1
     timeout: float | None = None
     max_failures: int | None = None
+    #: null: one job per trial at the config's ``seed``. A list: each trial runs one job per seed (``seed=<s>``,
+    #: in ``<subdir>/seed_<s>``), Optuna is told the mean objective, and each seed's result is kept in the trial's
+    #: ``seed_results`` attribute. With several seeds the pruner sees the first seed's job only.
+    seeds: list[int] | None = None
     #: database storages: seconds between a running trial's heartbeats, and the silence after which it is failed
     heartbeat_interval: int = 30
     grace_period: int = 120

@@ -10,7 +10,10 @@ per study; a point whose trial failed runs again on resume), ``workers`` (K proc
 storage), ``timeout`` (seconds after which no new trial starts), ``max_failures`` (failed trials in one call before
 the sweep stops with an error; null: n_trials), ``heartbeat_interval`` / ``grace_period`` (database storages: a
 RUNNING trial silent for the grace period is failed), ``max_retry`` (times a trial whose worker died is queued
-again), ``storage_timeout`` (seconds to wait for a locked SQLite file).
+again), ``storage_timeout`` (seconds to wait for a locked SQLite file), ``seeds`` (null: one job per trial; a list
+of seeds: one job per seed, ``seed=<s>`` in ``<subdir>/seed_<s>``, Optuna told the mean objective, each seed's
+result kept in the trial's ``seed_results`` with the means and ``<name>_std`` as attributes; a failed seed fails
+the trial; the pruner sees the first seed's job only, the later ones run without the ``TrialPruning`` callback).
 
 A worker that dies mid-trial is noticed by what it held: on a file storage (journal, SQLite) an exclusive lock on
 its lease file beside the storage (``bev360.study.WorkerLease``), which the kernel drops with the process; on a
@@ -45,7 +48,7 @@ import warnings
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from hydra.core.plugins import Plugins
 from hydra.plugins.sweeper import Sweeper
@@ -53,6 +56,9 @@ from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, OmegaConf
 
 from bev360.registry import check_targets
+
+if TYPE_CHECKING:
+    from bev360.study.trials import JobResult
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +88,7 @@ class OptunaSweeper(Sweeper):
         grace_period: int = 120,
         max_retry: int = 3,
         storage_timeout: float = 60.0,
+        seeds: Sequence[int] | None = None,
     ) -> None:
         if direction not in ("maximize", "minimize"):
             raise ValueError(f"hydra.sweeper.direction must be maximize or minimize, got {direction!r}")
@@ -104,6 +111,7 @@ class OptunaSweeper(Sweeper):
         self.heartbeat_interval, self.grace_period = heartbeat_interval, grace_period
         self.max_retry, self.storage_timeout = max_retry, storage_timeout
         self.sampler_cfg, self.pruner_cfg = sampler, pruner
+        self.seeds = _checked_seeds(seeds)
         self.params = dict(params or {})
         self.enqueue = list(enqueue or [])
         self.config: DictConfig | None = None
@@ -193,6 +201,13 @@ class OptunaSweeper(Sweeper):
                 f"hydra.sweeper.direction says {self.direction}; use another hydra.sweeper.study_name"
             )
         enqueue_missing(study, enqueue)
+        if "seeds" not in study.user_attrs:
+            study.set_user_attr("seeds", self.seeds)
+        elif study.user_attrs["seeds"] != self.seeds:
+            log.warning(
+                f"study {self.study_name!r} was started with hydra.sweeper.seeds={study.user_attrs['seeds']}, "
+                f"this call uses {self.seeds}: its trials' values are means over other seeds"
+            )
         if "overrides" not in study.user_attrs:
             study.set_user_attr("overrides", list(fixed))
         elif list(study.user_attrs["overrides"]) != list(fixed):
@@ -223,6 +238,8 @@ class OptunaSweeper(Sweeper):
 
         space = SearchSpace.parse(self.params, arguments)
         enqueue = [space.check_point(p, f"hydra.sweeper.enqueue[{i}]") for i, p in enumerate(self.enqueue)]
+        if self.seeds is not None:
+            self._check_seeds(space)
         study = self._open_study(space.fixed, enqueue)
         if self.workers > 1 and not self.worker:
             self._run_workers()
@@ -243,6 +260,27 @@ class OptunaSweeper(Sweeper):
                 "(see the trials' errors above) and rerun the same command to continue"
             )
         return [{"trial": t.number, "state": t.state.name, "value": t.value} for t in finished_trials(study)]
+
+    def _check_seeds(self, space: Any) -> None:
+        """Refuse a seed set twice (searched or fixed, and by ``hydra.sweeper.seeds``); say how pruning works."""
+        assert self.seeds is not None
+        fixed = [o for o in space.fixed if o.lstrip("+~").partition("=")[0] == "seed"]
+        if "seed" in space.distributions or fixed:
+            how = (
+                "searched by hydra.sweeper.params"
+                if "seed" in space.distributions
+                else f"fixed by {fixed[0]}"
+            )
+            raise ValueError(
+                f"`seed` is {how} and hydra.sweeper.seeds={self.seeds} runs every trial once per seed: "
+                "drop one of them"
+            )
+        if len(self.seeds) > 1 and self.pruner_cfg is not None and self.config is not None:
+            log.info(
+                f"hydra.sweeper.seeds: {len(self.seeds)} jobs per trial; the pruner judges the first seed's job "
+                f"(seed {self.seeds[0]}) alone, the later seeds run without the pruning callback "
+                f"({', '.join(f'callbacks.{k}' for k in _pruning_callbacks(self.config)) or 'none configured'})"
+            )
 
     def _failure_budget(self) -> int:
         return self.max_failures if self.max_failures is not None else self.n_trials
@@ -296,16 +334,9 @@ class OptunaSweeper(Sweeper):
 
     def _run_one(self, study: Any, space: Any, lease: Any) -> str:
         """Ask, launch and tell one trial; returns its outcome: complete, pruned, fail or surplus."""
-        import optuna
-
-        # The thread study.optimize runs; ask-and-tell has no public handle on it (null without heartbeats).
-        from optuna.storages._heartbeat import get_heartbeat_thread
         from optuna.trial import TrialState
-        from submitit.core.utils import FailedJobError, UncompletedJobError
 
-        from bev360.record import METRICS_FILE, SCORE_FIELDS, RecordError, read_record
         from bev360.study import FINISHED, LEASE_ATTR, worker_tag
-        from bev360.study.pruning import active_trial
 
         with warnings.catch_warnings():
             # We run the heartbeat thread ourselves, as Study.optimize would (below).
@@ -330,6 +361,91 @@ class OptunaSweeper(Sweeper):
         study.sampler = self._sampler(trial_number=trial.number)
         values = space.suggest(trial)
         overrides = [*space.fixed, *space.overrides(values)]
+        if self.seeds is None:
+            job = self._run_job(study, trial, overrides, label=f"trial {trial.number}")
+            if job.run_dir is not None:
+                trial.set_user_attr("run_dir", str(job.run_dir))
+            if job.outcome != "complete":
+                return self._end(study, trial, job)
+            assert job.value is not None
+            for key, val in job.headline.items():
+                trial.set_user_attr(key, val)
+            if job.record_error is not None:
+                trial.set_user_attr("record_error", job.record_error)
+            study.tell(trial, job.value)
+            return "complete"
+        return self._run_seeds(study, trial, overrides)
+
+    def _run_seeds(self, study: Any, trial: Any, overrides: list[str]) -> str:
+        """Run one job per seed of ``hydra.sweeper.seeds`` for ``trial`` and tell Optuna their mean objective.
+
+        Each seed's result goes into the trial's ``seed_results`` attribute (also when a later seed fails, which
+        fails the trial); the headline attributes are the means over the seeds, with ``<name>_std`` beside them.
+        """
+        from bev360.study.trials import seed_statistics
+
+        assert self.seeds is not None
+        results: list[dict[str, Any]] = []
+        for index, seed in enumerate(self.seeds):
+            job = self._run_job(
+                study,
+                trial,
+                [*overrides, *self._seed_overrides(seed, first=index == 0)],
+                label=f"trial {trial.number} seed {seed}",
+            )
+            if job.run_dir is not None:
+                # The trial's folder: its seeds' run folders are seed_<s> inside it.
+                trial.set_user_attr("run_dir", str(job.run_dir.parent))
+            if job.outcome == "complete":
+                assert job.value is not None
+                result: dict[str, Any] = {"seed": seed, "value": job.value, **job.headline}
+                if job.run_dir is not None:
+                    result["run_dir"] = str(job.run_dir)
+                if job.record_error is not None:
+                    result["record_error"] = job.record_error
+                results.append(result)
+                trial.set_user_attr("seed_results", results)  # kept as they come: a later failure keeps them
+                continue
+            if job.error is not None:
+                job.error = f"seed {seed}: {job.error}"[:2000]
+            return self._end(study, trial, job)
+        stats = seed_statistics(results)
+        for key, (mean, std) in stats.items():
+            if key != "value":  # the objective's mean is the trial's value itself
+                trial.set_user_attr(key, mean)
+            trial.set_user_attr(f"{key}_std", std)
+        stages = [r["stage"] for r in results if "stage" in r]
+        if stages:
+            trial.set_user_attr("stage", stages[0])
+        study.tell(trial, stats["value"][0])
+        return "complete"
+
+    def _seed_overrides(self, seed: int, *, first: bool) -> list[str]:
+        """What one seed's job adds to the trial's overrides: the seed, its own run folder, and (after the first
+        seed) no pruning callback, so the pruner only ever sees the first seed's learning curve."""
+        assert self.config is not None
+        sweep = OmegaConf.to_container(
+            self.config.hydra.sweep, resolve=False
+        )  # the subdir's ${...} kept as is
+        assert isinstance(sweep, dict)
+        out = [f"seed={seed}", f"hydra.sweep.subdir={sweep['subdir']}/seed_{seed}"]
+        if not first:
+            out += [f"~callbacks.{key}" for key in _pruning_callbacks(self.config)]
+        return out
+
+    def _run_job(self, study: Any, trial: Any, overrides: list[str], label: str) -> JobResult:
+        """Launch one job of ``trial`` and judge what it returned (the trial itself is not told here)."""
+        import optuna
+
+        # The thread study.optimize runs; ask-and-tell has no public handle on it (null without heartbeats).
+        from optuna.storages._heartbeat import get_heartbeat_thread
+        from optuna.trial import TrialState
+        from submitit.core.utils import FailedJobError, UncompletedJobError
+
+        from bev360.record import METRICS_FILE, SCORE_FIELDS, RecordError, read_record
+        from bev360.study.pruning import active_trial
+        from bev360.study.trials import JobResult
+
         try:
             # The storage and the trial go into the environment too, for a job that runs in another process.
             with (
@@ -340,10 +456,8 @@ class OptunaSweeper(Sweeper):
         except (FailedJobError, UncompletedJobError) as err:
             # A submitit job that ended without a result (killed, out of memory, its node lost, or an error
             # outside the task): this trial failed, as one that raised; max_failures decides whether to go on.
-            trial.set_user_attr("error", _job_error(err)[:2000])
-            study.tell(trial, state=TrialState.FAIL)
-            log.error(f"trial {trial.number}: its job ended without a result, recorded FAIL: {err}")
-            return "fail"
+            log.error(f"{label}: its job ended without a result, recorded FAIL: {err}")
+            return JobResult("fail", error=_job_error(err)[:2000])
         except BaseException as err:  # Ctrl-C (Lightning answers it with SystemExit) or a launcher fault
             trial.set_user_attr("error", f"interrupted ({type(err).__name__})")
             study.tell(trial, state=TrialState.FAIL)
@@ -351,35 +465,38 @@ class OptunaSweeper(Sweeper):
                 raise
             raise KeyboardInterrupt from err
         run_dir = Path(str(ret.hydra_cfg.hydra.runtime.output_dir)) if ret.hydra_cfg is not None else None
-        if run_dir is not None:
-            trial.set_user_attr("run_dir", str(run_dir))
         error = ret._return_value if ret.status.name == "FAILED" else None  # JobReturn re-raises it on access
         if isinstance(error, optuna.TrialPruned):
-            study.tell(trial, state=TrialState.PRUNED)
-            return "pruned"
+            return JobResult("pruned", run_dir=run_dir)
         value = None if error is not None else ret.return_value
         if error is None and (value is None or not math.isfinite(float(value))):
             error = ValueError(
                 f"the task returned {value!r}, not a finite objective: set optimized_metric to a logged metric"
             )
         if error is not None:
-            trial.set_user_attr("error", f"{type(error).__name__}: {error}"[:2000])
-            study.tell(trial, state=TrialState.FAIL)
-            return "fail"
+            return JobResult("fail", run_dir=run_dir, error=f"{type(error).__name__}: {error}"[:2000])
         assert value is not None  # checked with the error above
+        job = JobResult("complete", run_dir=run_dir, value=float(value))
         if run_dir is not None:
             try:
-                headline = read_record(run_dir / METRICS_FILE).headline((*SCORE_FIELDS, "stage"))
+                job.headline = read_record(run_dir / METRICS_FILE).headline((*SCORE_FIELDS, "stage"))
             except RecordError as err:  # the run finished and returned its objective: keep the trial, say why
-                trial.set_user_attr("record_error", str(err)[:2000])
+                job.record_error = str(err)[:2000]
                 log.warning(
-                    f"trial {trial.number} is complete ({float(value):.4g}), but its run record is unusable: {err}"
+                    f"{label} is complete ({float(value):.4g}), but its run record is unusable: {err}"
                 )
-            else:
-                for key, val in headline.items():
-                    trial.set_user_attr(key, val)
-        study.tell(trial, float(value))
-        return "complete"
+        return job
+
+    def _end(self, study: Any, trial: Any, job: JobResult) -> str:
+        """Tell Optuna a trial that did not complete: PRUNED, or FAIL with the job's error."""
+        from optuna.trial import TrialState
+
+        if job.outcome == "pruned":
+            study.tell(trial, state=TrialState.PRUNED)
+            return "pruned"
+        trial.set_user_attr("error", job.error)
+        study.tell(trial, state=TrialState.FAIL)
+        return "fail"
 
     # ------------------------------------------------------------------ K workers on one machine
     def _run_workers(self) -> None:
@@ -471,6 +588,39 @@ def _job_error(err: BaseException) -> str:
     if type(err).__name__ == "FailedJobError" and len(blocks) > 1 and blocks[1].strip():
         line += " " + blocks[1].strip().splitlines()[-1].strip()
     return f"{type(err).__name__}: {line}"
+
+
+def _checked_seeds(seeds: Sequence[int] | None) -> list[int] | None:
+    """``hydra.sweeper.seeds`` as a list of distinct integers (None: one job per trial, at the config's seed)."""
+    if seeds is None:
+        return None
+    out = list(seeds)
+    if not out:
+        raise ValueError(
+            "hydra.sweeper.seeds is empty: list the seeds each trial runs (e.g. [0, 1, 2]), or set it to null "
+            "for one job per trial at the config's `seed`"
+        )
+    bad = [s for s in out if isinstance(s, bool) or not isinstance(s, int)]
+    if bad:
+        raise ValueError(f"hydra.sweeper.seeds must list integers, got {bad}")
+    repeated = sorted({s for s in out if out.count(s) > 1})
+    if repeated:
+        raise ValueError(
+            f"hydra.sweeper.seeds lists {repeated} more than once; each seed runs once per trial, list it once"
+        )
+    return out
+
+
+def _pruning_callbacks(config: DictConfig) -> list[str]:
+    """The keys under ``callbacks`` whose node builds the pruning callback (``TrialPruning``)."""
+    from bev360.study.trials import TRIAL_PRUNING_TARGET
+
+    callbacks = config.get("callbacks") or {}
+    return [
+        str(key)
+        for key, node in callbacks.items()
+        if isinstance(node, DictConfig) and node.get("_target_") == TRIAL_PRUNING_TARGET
+    ]
 
 
 def _cuda_device_count() -> int:
