@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -155,6 +158,32 @@ def test_eval_refuses_a_checkpoint_that_names_an_unregistered_target(
     assert f"{key}._target_ = {target!r}" in str(err.value)
     assert not marker.exists()
     assert not (tmp_path / "eval" / "metrics.json").exists()
+
+
+def test_the_eval_command_refuses_a_crafted_checkpoint_in_one_line_with_exit_status_2(
+    trained_run, tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """`python -m bev360.eval` on a crafted checkpoint: exit status 2, one `error:` line naming the key, no
+    traceback, the payload never called, no record."""
+    ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
+    marker = tmp_path / "called"
+    ckpt[CONFIG_KEY]["model"]["loss"] = marker_node("builtins.open", marker)
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(ckpt, crafted)
+    run_dir = tmp_path / "eval"
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.eval", f"ckpt_path={crafted}", f"data.root={tiny_dataset}",
+         "data.synthetic=null", f"hydra.run.dir={run_dir}", "logger=null"],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "error: UnregisteredTargetError: checkpoint" in proc.stderr
+    assert "model.loss._target_ = 'builtins.open'" in proc.stderr and "Traceback" not in proc.stderr
+    assert not marker.exists() and not (run_dir / "metrics.json").exists()
 
 
 def test_eval_refuses_a_checkpoint_value_of_the_wrong_type(trained_run, compose_eval, tmp_path: Path) -> None:

@@ -33,6 +33,7 @@ from bev360.runs import (
     resolve_ckpt_path,
     seed_run,
     task_wrapper,
+    user_errors,
     write_metrics,
 )
 from bev360.train import split_fields
@@ -181,8 +182,9 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="eval")
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point."""
-    evaluate(cfg)
+    """Hydra entry point: bad input (a crafted or missing checkpoint, a bad data root) is one line and exit 2."""
+    with user_errors():
+        evaluate(cfg)
 
 
 if __name__ == "__main__":
