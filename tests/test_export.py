@@ -159,9 +159,10 @@ def test_parity_failure_exits_non_zero_names_the_delta_and_leaves_nothing(
     out = tmp_path / "out" / "model.pt2"
     with pytest.raises(SystemExit) as exit_info:
         run_cli(monkeypatch, f"ckpt_path={dense_ckpt}", "format=torch_export", f"out={out}")
-    assert exit_info.value.code == 1
+    assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert "ParityError" in err and "max |Δ| of `seg` at batch 1 is 0.01" in err
+    assert "error: ParityError:" in err and "max |Δ| of `seg` at batch 1 is 0.01" in err
+    assert "Traceback" not in err
     assert "export.tolerance=0.001" in err
     # neither the program, its partial file, the record nor the folder made for them
     assert list(tmp_path.iterdir()) == []

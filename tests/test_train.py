@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from google.protobuf.message import DecodeError
 from hydra.utils import instantiate
 
 from bev360.record import SCHEMA_VERSION, read_record
@@ -196,7 +197,12 @@ def test_wandb_offline_run_is_written_under_the_run_dir(compose_fast, tmp_path: 
     # summary) can reach the file a moment later, so read until they are there (bounded).
     deadline = time.monotonic() + 60
     while True:
-        history, summary = _history_and_summary(next(runs[0].glob("run-*.wandb")))
+        try:
+            history, summary = _history_and_summary(next(runs[0].glob("run-*.wandb")))
+        except DecodeError:  # a record caught half written; the next read has all of it
+            if time.monotonic() > deadline:
+                raise
+            history, summary = {}, {}
         if any(k.startswith("final/") for k in summary) or time.monotonic() > deadline:
             break
         time.sleep(1)
@@ -241,6 +247,8 @@ def wandb_records(path: Path) -> list:
             pos += block - pos % block
             continue
         length, kind = int.from_bytes(data[pos + 4 : pos + 6], "little"), data[pos + 6]
+        if pos + 7 + length > len(data):  # the writer is still at it: the last chunk is not all there yet
+            break
         chunk = data[pos + 7 : pos + 7 + length]
         pos += 7 + length
         if kind == 1:  # full

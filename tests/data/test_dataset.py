@@ -151,7 +151,7 @@ def test_construction_fails_with_clear_layout_errors(tmp_path):
 
 def test_bad_arguments(root):
     with pytest.raises(ValueError, match="split"):
-        Dur360BEVDataset(root, split="test")
+        Dur360BEVDataset(root, split="validation")
     with pytest.raises(ValueError, match="target_mode"):
         Dur360BEVDataset(root, target_mode="clean")
     with pytest.raises(ValueError, match="classes"):
