@@ -13,9 +13,10 @@ import torch
 from hydra.core.global_hydra import GlobalHydra
 
 from bev360.data.dataset import collate_bev
-from bev360.eval import evaluate, load_checkpoint
+from bev360.eval import evaluate
 from bev360.lit_module import CONFIG_KEY
 from bev360.record import read_record
+from bev360.runs import read_checkpoint
 from helpers.ci import marker_node
 from helpers.config import compose_config
 
@@ -41,7 +42,7 @@ def compose_eval(tmp_path: Path, tiny_dataset: Path):
 
 
 def test_checkpoint_carries_the_resolved_config(trained_run) -> None:
-    ckpt = load_checkpoint(trained_run["summary"]["checkpoint"])
+    ckpt = read_checkpoint(trained_run["summary"]["checkpoint"])
     stored = ckpt[CONFIG_KEY]
     assert stored["model"]["_target_"] == "bev360.lit_module.BEVLitModule"
     assert stored["grid"]["rows"] == 40 and stored["model"]["grid"] == stored["grid"]

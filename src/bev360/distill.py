@@ -115,15 +115,15 @@ def load_teacher(path: str | Path, grid: BEVGrid) -> tuple[LidarBEVNet, dict[str
     """
     from hydra.utils import instantiate
 
-    from bev360.eval import load_checkpoint
     from bev360.registry import check_targets
+    from bev360.runs import read_checkpoint
 
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(
             f"model.teacher_ckpt={path}: no such file; pass the last.ckpt (or best) of an experiment=lidar_teacher run"
         )
-    checkpoint = load_checkpoint(path)
+    checkpoint = read_checkpoint(path)
     stored = checkpoint.get(CONFIG_KEY)
     if not isinstance(stored, dict):
         raise ValueError(

@@ -9,7 +9,6 @@ from typing import Any
 
 import hydra
 import lightning as L
-import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -30,6 +29,7 @@ from bev360.runs import (
     null_group_overrides,
     plain,
     print_summary,
+    read_checkpoint,
     resolve_ckpt_path,
     seed_run,
     task_wrapper,
@@ -39,17 +39,6 @@ from bev360.runs import (
 from bev360.train import split_fields
 
 log = RankedLogger(__name__)
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint with ``torch.load(weights_only=True)`` (tensors and plain values only)."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # an unsafe or corrupt file: say which and what to do
-        raise RuntimeError(
-            f"cannot load checkpoint {path} with weights_only=True ({err}); it must be a bev360 training "
-            "checkpoint (.ckpt written by ModelCheckpoint) from a trusted source"
-        ) from err
 
 
 def run_config_for(
@@ -108,7 +97,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     ckpt_path = resolve_ckpt_path(cfg)
     if ckpt_path is None:
         raise ValueError("eval needs ckpt_path=/path/to/file.ckpt")
-    checkpoint = load_checkpoint(ckpt_path)
+    checkpoint = read_checkpoint(ckpt_path)
     run_cfg = run_config_for(cfg, checkpoint, ckpt_path)
     # Before anything is built: every _target_ registered (eval.yaml's own parts too), every value of its type.
     check_config(run_cfg, source=f"the eval config rebuilt from checkpoint {ckpt_path}")

@@ -30,6 +30,7 @@ from bev360.models.hub import CONFIG_FILE, ModelCardInfo, part_configs
 from bev360.models.net import BEVNet, build_net
 from bev360.record import METRICS_FILE, RecordError, RunRecord, read_record
 from bev360.registry import check_targets
+from bev360.runs import read_checkpoint
 
 #: Prefix of the network's weights in the lit module's ``state_dict``.
 NET_PREFIX = "net."
@@ -112,7 +113,7 @@ def load_model(path: str | os.PathLike[str], map_location: str | torch.device = 
             f"{path} not found: pass a bev360 training checkpoint (.ckpt) or a pretrained folder ({CONFIG_FILE} + "
             "model.safetensors)"
         )
-    checkpoint = _read_checkpoint(path)
+    checkpoint = read_checkpoint(path)
     stored = checkpoint.get(CONFIG_KEY)
     if not isinstance(stored, dict):
         raise RuntimeError(
@@ -155,19 +156,6 @@ def load_model(path: str | os.PathLike[str], map_location: str | torch.device = 
         record=_run_record(run_dir),
         train_command=_train_command(run_dir),
     )
-
-
-def _read_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # an unsafe pickle, a truncated file, not a checkpoint at all
-        raise RuntimeError(
-            f"cannot load {path} with torch.load(weights_only=True) ({type(err).__name__}: {str(err)[:300]}); it "
-            "must be a bev360 training checkpoint (.ckpt) from a source you trust, or a pretrained folder"
-        ) from err
-    if not isinstance(checkpoint, dict):
-        raise RuntimeError(f"{path} holds a {type(checkpoint).__name__}, not a bev360 training checkpoint")
-    return checkpoint
 
 
 def _image_size(stored: dict[str, Any]) -> tuple[int, int]:

@@ -231,10 +231,21 @@ def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Pat
     )
 
 
-def checkpoint_problem(path: str | Path) -> str | None:
-    """Why ``path`` cannot resume a run (it does not load, or lacks ``state_dict`` / ``global_step``); None if it can.
+class CheckpointReadError(RuntimeError):
+    """A file that does not load as a checkpoint with ``torch.load(weights_only=True)``; ``reason`` says why."""
 
-    The file is read as data (``torch.load(weights_only=True)``, onto the CPU), so nothing in it runs.
+    def __init__(self, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint file as data: ``torch.load(weights_only=True)`` onto the CPU, so nothing in it runs.
+
+    The one reader of checkpoint files (eval, resume lookup, predict/export, the distillation teacher, gpu_check);
+    what a caller builds from the stored config it checks against the registry first. Raises
+    :class:`CheckpointReadError` naming the file for an unsafe pickle, a truncated or foreign file, or a file
+    that is not a dict.
     """
     import pickle
     import zipfile
@@ -244,11 +255,31 @@ def checkpoint_problem(path: str | Path) -> str | None:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
-        return (
-            f"does not load ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else 'no detail'})"
+        reason = f"{type(err).__name__}: {str(err).splitlines()[0][:300] if str(err) else 'no detail'}"
+        raise CheckpointReadError(
+            f"cannot load {path} with torch.load(weights_only=True) ({reason}); it must be a bev360 training "
+            "checkpoint (.ckpt) from a source you trust, or a pretrained folder",
+            reason,
+        ) from err
+    if not isinstance(checkpoint, dict):
+        kind = type(checkpoint).__name__
+        raise CheckpointReadError(
+            f"{path} holds a {kind}, not a bev360 training checkpoint", f"holds a {kind}"
         )
-    if not isinstance(checkpoint, Mapping):
-        return f"holds a {type(checkpoint).__name__}, not a Lightning checkpoint"
+    return checkpoint
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot resume a run (it does not load, or lacks ``state_dict`` / ``global_step``); None if it can.
+
+    The file is read as data (:func:`read_checkpoint`), so nothing in it runs.
+    """
+    try:
+        checkpoint = read_checkpoint(path)
+    except CheckpointReadError as err:
+        if err.reason.startswith("holds a "):
+            return f"{err.reason}, not a Lightning checkpoint"
+        return f"does not load ({err.reason})"
     missing = [key for key in ("state_dict", "global_step") if key not in checkpoint]
     if missing:
         return f"is no Lightning training checkpoint (no {' or '.join(missing)})"
