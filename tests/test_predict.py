@@ -32,13 +32,17 @@ from helpers.config import TINY_IMAGE, compose_config
 #: Frames of the tiny set the tests predict (its first four, all in the training split).
 FRAMES = 4
 #: Size of the test panoramas (2:1, a few times the 64 × 128 frames' angular density).
-PANO = (128, 256)
-#: Least pooled IoU of the thresholded raw and equirect maps of the 4 frames (the issue's bar). Measured with
-#: ``confident_run``'s model on a 2-core AMD EPYC: 0.938 and 0.943 in two runs (per frame 0.84-0.98) from
-#: panoramas stitched with the lens vignetting, 0.91 from flat-field ones
-#: (per frame 0.88-1.0). The stored 64 × 128 frames are ray-cast at that size with per-pixel noise (1-4 grey
-#: levels) and a blur of 0.45-0.8 frame pixels (1.4-2.5°); a panorama's noise and blur are per panorama pixel,
-#: averaged down to the network size. A model trained on 6 frames keys on those frames' own pixels.
+PANO = (256, 512)
+#: Size at which the agreement test ray-casts raw frames of the same scenes: twice the network input, as a camera
+#: records more pixels than a small model takes (predict shrinks them by area averaging, as it does panoramas).
+CAMERA_FRAME = (128, 256)
+#: Least IoU of the thresholded maps from the panoramas and from raw frames of the same scenes, per frame (the
+#: issue's bar). Measured with ``confident_run``'s model on a 2-core AMD EPYC, panoramas stitched with the lens
+#: vignetting: against the 128 × 256 raw frames 0.960 / 0.991 / 0.978 / 0.968 (pooled 0.974); against the
+#: tiny set's stored 64 × 128 frames pooled 0.943 (0.91 from flat-field panoramas), per frame down to 0.84 on
+#: frame 0. That 0.84 is the model's own spread, not the remap: raw frames of the same scene ray-cast at
+#: 128 × 256 agree with the stored ones on frame 0 at 0.85 too (the stored frames are ray-cast at 64 × 128, one
+#: ray per pixel; the others are averaged down from more rays, and a model trained on 6 frames keys on pixels).
 AGREEMENT_IOU = 0.9
 #: Frame rate of the test video.
 FPS = 5.0
@@ -72,6 +76,20 @@ def panoramas(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for i in range(FRAMES):
         pano = equirect_frame(seed=0, index=i, image_size=PANO, lens_vignetting=True)
         layout.write_image(folder / f"{layout.stem(i)}.png", pano)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def camera_frames(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Raw dual-fisheye frames of the same 4 scenes, ray-cast at ``CAMERA_FRAME`` with everything the stored
+    frames carry (vignetting, blur, noise) and stored in the camera's layout, named by the frame stems."""
+    from bev360.data.images import upright_to_raw
+    from bev360.data.synthetic import frame_scene, render_frame
+
+    folder = tmp_path_factory.mktemp("camera_frames")
+    for i in range(FRAMES):
+        upright, _ = render_frame(frame_scene(0, i), None, CAMERA_FRAME)
+        layout.write_image(folder / f"{layout.stem(i)}.png", upright_to_raw(upright))
     return folder
 
 
@@ -258,6 +276,7 @@ def test_a_video_with_a_frame_count_has_a_length(
 def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
     run_predict: PredictFn,
     raw_frames: Path,
+    camera_frames: Path,
     panoramas: Path,
     tmp_path: Path,
     tiny_dataset: Path,
@@ -266,17 +285,19 @@ def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
     """Equirect panoramas of the same scenes give what the raw frames give, at the network input and at its output.
 
     The input: the upright frame predict makes from each panorama is close to the dataset's stored frame of
-    that scene inside the lens circles (both carry the lens vignetting; their sensor noise differs),
-    much closer than to the other frames. The output, with ``confident_run``'s model: the masks thresholded at
-    0.5 (neither empty nor everything) from the panoramas and from the raw frames overlap with a pooled IoU of
-    at least ``AGREEMENT_IOU`` over the 4 frames, and clearly more than with the maps of other frames, or the
-    panorama maps turned upside down or mirrored.
+    that scene inside the lens circles (both carry the lens vignetting; their sensor noise differs), much closer
+    than to the other frames. The output, with ``confident_run``'s model, the masks thresholded at 0.5 (neither
+    empty nor everything): the panoramas' and the raw ``camera_frames``' masks overlap with an IoU of at least
+    ``AGREEMENT_IOU`` on every frame, and their pooled IoU is clearly more than with the maps of other frames,
+    or the panorama maps turned upside down or mirrored; against the stored 64 × 128 frames the pooled IoU is
+    at least ``AGREEMENT_IOU`` too.
     """
     from bev360.data.frames import PredictFrames
     from bev360.geometry import equirect_remap
 
     ckpt = confident_run["ckpt"]
-    run_predict(raw_frames, out=tmp_path / "raw", ckpt_path=ckpt)
+    run_predict(raw_frames, out=tmp_path / "stored", ckpt_path=ckpt)
+    run_predict(camera_frames, out=tmp_path / "raw", ckpt_path=ckpt)
     summary, objects = run_predict(
         panoramas, "input_format=equirect", out=tmp_path / "equirect", ckpt_path=ckpt
     )
@@ -289,30 +310,33 @@ def test_predict_over_equirect_panoramas_agrees_with_the_raw_frames(
     dataset = Dur360BEVDataset(tiny_dataset, split="all", image_size=TINY_IMAGE, grid=model.grid)
     _, _, inside = equirect_remap(model.camera, model.image_size, PANO)
     remapped = [frames[i]["image"].numpy() for i in range(FRAMES)]
-    stored = [dataset[i]["image"].numpy() for i in range(FRAMES)]
+    stored_inputs = [dataset[i]["image"].numpy() for i in range(FRAMES)]
     for i in range(FRAMES):
-        mad = [float(np.abs(remapped[i] - stored[j])[:, inside].mean()) for j in range(FRAMES)]
+        mad = [float(np.abs(remapped[i] - stored_inputs[j])[:, inside].mean()) for j in range(FRAMES)]
         assert mad[i] * 2 < min(m for j, m in enumerate(mad) if j != i), (i, mad)
 
-    raw = np.stack([seg_of(tmp_path / "raw", s) for s in stems()])
-    pano = np.stack([seg_of(tmp_path / "equirect", s) for s in stems()])
+    stored, raw, pano = (
+        np.stack([seg_of(tmp_path / out, s) for s in stems()]) for out in ("stored", "raw", "equirect")
+    )
     threshold = 0.5
-    for maps in (raw, pano):
+    for maps in (stored, raw, pano):
         share = (maps > threshold).mean(axis=(1, 2))
         assert (share > 0).all() and (share < 0.5).all(), share  # every mask holds cells, none is everything
+    per_frame = [thresholded_iou(raw[i : i + 1], pano[i : i + 1], threshold) for i in range(FRAMES)]
     matched = thresholded_iou(raw, pano, threshold)
     others = [thresholded_iou(raw, np.roll(pano, k, axis=0), threshold) for k in range(1, FRAMES)]
     others += [
         thresholded_iou(raw, pano[:, ::-1], threshold),
         thresholded_iou(raw, pano[:, :, ::-1], threshold),
     ]
-    per_frame = [thresholded_iou(raw[i : i + 1], pano[i : i + 1], threshold) for i in range(FRAMES)]
+    vs_stored = thresholded_iou(stored, pano, threshold)
     print(
-        f"raw vs equirect: pooled IoU {matched:.3f} at {threshold}, per frame {np.round(per_frame, 3)}; "
-        f"other pairings {np.round(others, 3)}"
+        f"raw vs equirect: IoU per frame {np.round(per_frame, 3)}, pooled {matched:.3f} at {threshold}; other "
+        f"pairings {np.round(others, 3)}; stored 64 x 128 frames vs equirect: pooled {vs_stored:.3f}"
     )
-    assert matched >= AGREEMENT_IOU, (matched, others)
+    assert min(per_frame) >= AGREEMENT_IOU, (per_frame, others)
     assert matched > max(others) + 0.2, (matched, others)
+    assert vs_stored >= AGREEMENT_IOU, vs_stored
 
 
 def thresholded_iou(raw: np.ndarray, other: np.ndarray, threshold: float) -> float:
