@@ -91,6 +91,7 @@ def test_the_teacher_smoke_run_trains_on_lidar_and_writes_its_record(teacher_run
     model = teacher_run["model"]
     assert record.stage == "test" and record.steps == 2 and record.experiment == "lidar_teacher"
     assert record.sampler == "PillarEncoder" and record.iou_100 is not None and 0 <= record.iou_100 <= 1
+    assert record.neck is None  # the LiDAR network has no neck (not the name of None's type)
     assert record.params_m == pytest.approx(count_parameters(model.net) / 1e6)
     assert record.checkpoint is not None and Path(record.checkpoint).is_file()
     assert "teacher" not in record.extra

@@ -135,7 +135,6 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         **split_fields(datamodule),
         experiment=choices.get("experiment"),
         **model_fields(model, choices, compat_name),
-        neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         seed=seed,
         train_seed=stored.get("seed"),
         steps=int(checkpoint.get("global_step", 0)),

@@ -332,15 +332,22 @@ def float_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
 
 
 def model_fields(model: Any, choices: Mapping[str, str], compat: str | None) -> dict[str, Any]:
-    """The parts of a BEVLitModule a run summary names: sampler, backbone, loss, γ and compat label.
+    """The parts of a BEVLitModule a run summary names: sampler, neck, backbone, loss, γ and compat label.
 
-    Group options chosen on the command line (``choices``) win; otherwise the names come from the modules.
+    Group options chosen on the command line (``choices``) win; otherwise the names come from the modules (the
+    class name; None for a part the network does not have, e.g. the LiDAR teacher's neck and sampler).
     ``compat`` is the run config's ``compat.name``: the modules hold only the switches, not the label.
     """
     net = getattr(model, "net", None)
     loss = getattr(model, "loss", None)
+
+    def class_name(part: str) -> str | None:
+        module = getattr(net, part, None)
+        return None if module is None else type(module).__name__
+
     return {
-        "sampler": choices.get("sampler") or type(getattr(net, "sampler", None)).__name__,
+        "sampler": choices.get("sampler") or class_name("sampler"),
+        "neck": class_name("neck"),
         "backbone": choices.get("backbone") or getattr(getattr(net, "backbone", None), "name", None),
         "loss": getattr(loss, "seg", None),
         "gamma": getattr(loss, "gamma", None),

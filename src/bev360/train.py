@@ -196,7 +196,6 @@ def run_summary(
         test={k.removeprefix("test/"): v for k, v in test.items() if k.startswith("test/")},
         **dict(splits or {}),
         **model_fields(model, choices, OmegaConf.select(cfg, "compat.name")),
-        neck=type(getattr(getattr(model, "net", None), "neck", None)).__name__,
         seed=cfg.get("seed"),
         steps=int(trainer.global_step),
         epochs=int(trainer.current_epoch),

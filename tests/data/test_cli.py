@@ -38,6 +38,19 @@ def test_show_writes_frame_above_labelled_bev_panels(tmp_path: Path, capsys):
     assert "out of range" in capsys.readouterr().err
 
 
+def test_show_takes_the_test_split_the_held_out_block(tiny_dataset: Path, tmp_path: Path, capsys):
+    """`--split test` is the split pickle's held-out block (as `val` is without a data module)."""
+    held_out = Dur360BEVDataset(tiny_dataset, split="test")
+    out = tmp_path / "test.png"
+    assert main(["show", str(tiny_dataset), "--split", "test", "--index", "0", "--out", str(out)]) == 0
+    assert held_out[0]["stem"] in capsys.readouterr().out and out.is_file()
+    assert (
+        main(["show", str(tiny_dataset), "--split", "test", "--index", str(len(held_out)), "--out", str(out)])
+        == 1
+    )
+    assert "'test' split" in capsys.readouterr().err
+
+
 def test_synth_if_missing_is_a_no_op_on_a_complete_set(small_set: Path, capsys):
     md5 = layout.Layout(small_set).md5_path()
     stamp = md5.stat().st_mtime_ns

@@ -159,7 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("root", help="dataset root")
     p.add_argument("--index", type=int, default=0, help="item index within --split (default 0)")
     p.add_argument("--out", required=True, help="PNG file to write")
-    p.add_argument("--split", default="all", choices=("train", "val", "all"))
+    p.add_argument(
+        "--split",
+        default="all",
+        choices=("train", "val", "test", "all"),
+        help="train: the split pickle's training frames; val, test: its held-out block; all (default)",
+    )
     p.add_argument("--version", default="initial", choices=layout.VERSIONS)
     p.add_argument("--target-mode", default="legacy", choices=("legacy", "exact"))
     p.set_defaults(func=_cmd_show)
