@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
-from bev360.lit_module import CONFIG_KEY, BEVLitModule
+from bev360.lit_module import BEVLitModule
 from bev360.losses import DistillLoss
 from bev360.metrics import count_parameters
 from bev360.models.heads import DenseHeads
@@ -115,8 +115,7 @@ def load_teacher(path: str | Path, grid: BEVGrid) -> tuple[LidarBEVNet, dict[str
     """
     from hydra.utils import instantiate
 
-    from bev360.registry import check_targets
-    from bev360.runs import read_checkpoint
+    from bev360.runs import read_checkpoint, stored_run_config
 
     path = Path(path).expanduser()
     if not path.is_file():
@@ -124,13 +123,12 @@ def load_teacher(path: str | Path, grid: BEVGrid) -> tuple[LidarBEVNet, dict[str
             f"model.teacher_ckpt={path}: no such file; pass the last.ckpt (or best) of an experiment=lidar_teacher run"
         )
     checkpoint = read_checkpoint(path)
-    stored = checkpoint.get(CONFIG_KEY)
-    if not isinstance(stored, dict):
-        raise ValueError(
-            f"model.teacher_ckpt={path} carries no run config (`{CONFIG_KEY}`): use a checkpoint written by "
-            "`python -m bev360.train experiment=lidar_teacher`"
-        )
-    check_targets(stored, source=f"teacher checkpoint {path} (stored config `{CONFIG_KEY}`)")
+    stored = stored_run_config(
+        checkpoint,
+        path,
+        what="teacher checkpoint",
+        fix="pass model.teacher_ckpt= a checkpoint of `python -m bev360.train experiment=lidar_teacher`",
+    )
     model_cfg = stored.get("model")
     target = model_cfg.get("_target_") if isinstance(model_cfg, dict) else None
     if target != TEACHER_TARGET:

@@ -180,15 +180,10 @@ def _load_run(checkpoint: str | Path) -> tuple[Any, Any]:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    from bev360.lit_module import CONFIG_KEY
-    from bev360.registry import check_targets
-    from bev360.runs import read_checkpoint
+    from bev360.runs import read_checkpoint, stored_run_config
 
     ckpt = read_checkpoint(checkpoint)
-    if ckpt.get(CONFIG_KEY) is None:
-        raise KeyError(f"{checkpoint} carries no run config; it was not written by bev360.train")
-    check_targets(ckpt[CONFIG_KEY], source=f"checkpoint {checkpoint} (stored config `{CONFIG_KEY}`)")
-    cfg = OmegaConf.create(ckpt[CONFIG_KEY])
+    cfg = OmegaConf.create(stored_run_config(ckpt, checkpoint))
     model = instantiate(cfg.model)
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), cfg

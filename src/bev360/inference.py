@@ -25,12 +25,10 @@ import torch
 
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.geometry.camera import REFERENCE_IMAGE_SIZE
-from bev360.lit_module import CONFIG_KEY
 from bev360.models.hub import CONFIG_FILE, ModelCardInfo, part_configs
 from bev360.models.net import BEVNet, build_net
 from bev360.record import METRICS_FILE, RecordError, RunRecord, read_record
-from bev360.registry import check_targets
-from bev360.runs import read_checkpoint
+from bev360.runs import read_checkpoint, stored_run_config
 
 #: Prefix of the network's weights in the lit module's ``state_dict``.
 NET_PREFIX = "net."
@@ -114,13 +112,7 @@ def load_model(path: str | os.PathLike[str], map_location: str | torch.device = 
             "model.safetensors)"
         )
     checkpoint = read_checkpoint(path)
-    stored = checkpoint.get(CONFIG_KEY)
-    if not isinstance(stored, dict):
-        raise RuntimeError(
-            f"checkpoint {path} carries no run config (`{CONFIG_KEY}`), so its architecture is unknown; use a "
-            "checkpoint written by bev360.train"
-        )
-    check_targets(stored, source=f"checkpoint {path} (stored config `{CONFIG_KEY}`)")
+    stored = stored_run_config(checkpoint, path)
     for key in ("model", "grid", "camera"):
         if not isinstance(stored.get(key), dict):
             raise RuntimeError(

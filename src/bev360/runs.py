@@ -269,6 +269,29 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return checkpoint
 
 
+def stored_run_config(
+    checkpoint: Mapping[str, Any], path: str | Path, what: str = "checkpoint", fix: str = ""
+) -> dict[str, Any]:
+    """The run config a bev360 training checkpoint stores, checked against the registry before anyone reads it.
+
+    ``what`` names the file in the messages (e.g. "teacher checkpoint"), ``fix`` says what to pass instead.
+    Raises :class:`CheckpointReadError` when the checkpoint stores none (not written by ``bev360.train``) and
+    ``bev360.registry.UnregisteredTargetError`` when it names a ``_target_`` outside the registry.
+    """
+    from bev360.lit_module import CONFIG_KEY
+    from bev360.registry import check_targets
+
+    stored = checkpoint.get(CONFIG_KEY)
+    if not isinstance(stored, dict):
+        raise CheckpointReadError(
+            f"{what} {path} carries no run config (`{CONFIG_KEY}`), so its architecture is unknown; "
+            f"{fix or 'use a checkpoint written by bev360.train'}",
+            "no run config",
+        )
+    check_targets(stored, source=f"{what} {path} (stored config `{CONFIG_KEY}`)")
+    return stored
+
+
 def checkpoint_problem(path: str | Path) -> str | None:
     """Why ``path`` cannot resume a run (it does not load, or lacks ``state_dict`` / ``global_step``); None if it can.
 
