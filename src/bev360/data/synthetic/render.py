@@ -8,6 +8,7 @@ equirectangular panorama (:mod:`bev360.geometry.equirect`), the input of ``predi
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -412,17 +413,21 @@ def _equirect_bundle(image_size: tuple[int, int]) -> RayBundle:
     return _EQUIRECT_CACHE[image_size]
 
 
+@functools.lru_cache(maxsize=1)
 def _equirect_lens_radius(image_size: tuple[int, int]) -> np.ndarray:
     """Lens-local radius (H·W,) of the pixel each panorama ray lands on in :func:`render_frame`'s default camera.
 
     The lens that sees a direction is the one it is in front of (angle ≤ 90°), so every radius is inside the
-    lens circle; :func:`render_frame` darkens that pixel by ``vignetting · r^2.5``.
+    lens circle; :func:`render_frame` darkens that pixel by ``vignetting · r^2.5``. Cached (read-only): a
+    panorama job renders many frames of one size.
     """
     rays = torch.from_numpy(equirect_directions(image_size).reshape(-1, 3))
     uv = DualFisheyeCamera(image_size=image_size).project(rays).numpy()
     xg, yg = uv[:, 0], uv[:, 1]
     u = np.where(xg > 0, 2 * xg - 1, 2 * xg + 1)
-    return np.minimum(np.sqrt(u * u + yg * yg), 1.0).astype(np.float32)
+    radius = np.minimum(np.sqrt(u * u + yg * yg), 1.0).astype(np.float32)
+    radius.setflags(write=False)
+    return radius
 
 
 def render_equirect(
