@@ -37,5 +37,6 @@ model:
 
 trainer:
   max_epochs: 9
-  precision: bf16-mixed
+  # bf16-mixed where bf16 is fast (a GPU, a CPU with AVX-512 or AMX), else 32-true: README "Precision on CPU"
+  precision: ${bev360.fast_precision:${trainer.accelerator}}
   log_every_n_steps: 10

@@ -7,7 +7,8 @@ trials) and the tests, so a composed config means the same everywhere: the real 
 ``check_config`` runs before anything is instantiated: every ``_target_`` must be registered
 (:mod:`bev360.registry`), and every value given to a target must fit the type its constructor declares, so a
 wrong type names its key and the type expected. Importing this module registers the ``${bev360.run_id:}``
-resolver that names run directories: unique per process, shared by the processes of one SLURM job or torchrun.
+resolver that names run directories: unique per process, shared by the processes of one SLURM job or torchrun,
+and the ``${bev360.fast_precision:}`` resolver that picks bf16-mixed only where bf16 is fast.
 """
 
 from __future__ import annotations
@@ -177,6 +178,54 @@ def _checked_id(ident: str, source: str) -> str:
 # load_sweep_config copies the master config's resolver cache into each job's config, so a submitit job resolves
 # hydra.sweep.dir to the folder its launcher created, whatever its own environment says.
 OmegaConf.register_new_resolver("bev360.run_id", run_id, use_cache=True, replace=True)
+
+
+# ------------------------------------------------------------------------------------------ mixed precision
+@cache
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU runs bf16 convolutions and matmuls natively (oneDNN's bf16 path: AVX-512 or AMX).
+
+    Without it (AVX2-only CPUs) PyTorch falls back to its slow reference kernels under bf16 autocast: on a 2-core
+    AVX2 AMD EPYC the quickstart's training step took 37.7 s in bf16-mixed against 1.56 s in fp32 (README
+    "Precision on CPU").
+    """
+    import torch
+
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        # a torch without the probe: AVX-512 is what oneDNN's bf16 path needs
+        return bool(getattr(torch.cpu, "_is_avx512_supported", lambda: False)())
+
+
+def fast_precision(accelerator: str = "cpu") -> str:
+    """``bf16-mixed`` where bf16 autocast is fast on ``accelerator``, else ``32-true``.
+
+    The ``${bev360.fast_precision:${trainer.accelerator}}`` resolver of the CPU experiments (quickstart, LiDAR
+    teacher): a GPU, or a CPU with oneDNN's bf16 path, trains in bf16-mixed; an AVX2-only CPU in fp32, where
+    bf16 autocast is some twenty times slower. The run's ``metrics.json`` records the precision it resolved
+    to; ``trainer.precision=bf16-mixed`` (or any precision) given explicitly replaces the resolver.
+    """
+    name = str(accelerator).lower()
+    if name == "auto":
+        import torch
+
+        name = "gpu" if torch.cuda.is_available() else "cpu"
+    if name != "cpu":
+        return "bf16-mixed"
+    if cpu_has_fast_bf16():
+        return "bf16-mixed"
+    import logging
+
+    logging.getLogger(__name__).warning(
+        "this CPU has no native bf16 (oneDNN's bf16 path needs AVX-512 or AMX), so the run trains in 32-true, "
+        "bf16-mixed would be some twenty times slower here; give trainer.precision=bf16-mixed to force it"
+    )
+    return "32-true"
+
+
+# use_cache: the warning above is logged once per config, not at every access of trainer.precision
+OmegaConf.register_new_resolver("bev360.fast_precision", fast_precision, use_cache=True, replace=True)
 
 
 # ---------------------------------------------------------------------------------------------- config checks
