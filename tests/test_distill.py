@@ -309,6 +309,34 @@ def test_the_camera_path_reads_no_lidar_even_where_the_sweeps_exist(lidar_datase
     assert isinstance(points, list) and len(points) == 2 and points[0].shape[1] == len(layout.LIDAR_FIELDS)
 
 
+def test_load_lidar_train_reads_the_sweeps_of_the_training_frames_only(lidar_dataset: Path) -> None:
+    kwargs: dict[str, Any] = {"image_size": list(TINY_IMAGE), "batch_size": 2, "val_source": "test_block"}
+    datamodule = Dur360BEVDataModule(lidar_dataset, load_lidar="train", **kwargs)
+    datamodule.setup("fit")
+    datamodule.setup("test")
+    assert (
+        datamodule.train_set is not None
+        and datamodule.val_set is not None
+        and datamodule.test_set is not None
+    )
+    assert datamodule.train_set[0]["points"].shape[1] == len(layout.LIDAR_FIELDS)
+    assert "points" not in datamodule.val_set[0] and "points" not in datamodule.test_set[0]
+
+
+def test_the_distill_experiment_reads_lidar_in_training_only(lidar_dataset: Path, tmp_path: Path) -> None:
+    cfg = _compose(lidar_dataset, tmp_path, ["experiment=distill", *SMOKE, "model.teacher_ckpt=t.ckpt"])
+    assert cfg.data.load_lidar == "train"
+    assert instantiate(cfg.data).lidar_splits == ("train",)
+    teacher = _compose(lidar_dataset, tmp_path, ["experiment=lidar_teacher", *SMOKE], run="teacher")
+    assert instantiate(teacher.data).lidar_splits == ("train", "val", "test")
+
+
+@pytest.mark.parametrize("value", ["val", "yes", 1])
+def test_a_bad_load_lidar_value_names_the_key_and_the_choices(lidar_dataset: Path, value: Any) -> None:
+    with pytest.raises(ValueError, match=r"data.load_lidar=.*true .* false .* train"):
+        Dur360BEVDataModule(lidar_dataset, load_lidar=value)
+
+
 def test_a_camera_only_synthetic_set_asked_for_lidar_is_completed(tmp_path: Path) -> None:
     root = tmp_path / "set"
     synthetic.generate(root, frames=4, seed=0, val_fraction=0.25, image_size=(32, 64), progress=False)

@@ -47,6 +47,7 @@ shuffle_train: true
 # keep loaded items in memory for later epochs (about 1 MB per frame at 256 × 512; with persistent_workers)
 cache: false
 drop_last: false
-# read each frame's LiDAR sweep (items get `points`); only models that use them need it (docs/distillation.md)
+# read each frame's LiDAR sweep (items get `points`): true, false, or train (the training split only, for
+# distillation); only models that use them need it (docs/distillation.md)
 load_lidar: false
 synthetic: null

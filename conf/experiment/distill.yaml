@@ -13,6 +13,7 @@ task_name: distill
 tags: [distill, synthetic]
 
 data:
-  load_lidar: true
+  # the LiDAR sweeps of the training frames only: the teacher runs only in training
+  load_lidar: train
   synthetic:
     lidar: true

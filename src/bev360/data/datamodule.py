@@ -164,7 +164,7 @@ class Dur360BEVDataModule(L.LightningDataModule):
         class_map: Mapping[str, str | None] | None = None,
         label_limits: layout.LabelLimits | Mapping[str, float] | None = None,
         timeout: float = DEFAULT_TIMEOUT_S,
-        load_lidar: bool = False,
+        load_lidar: bool | str = False,
         val_source: str = "train_holdout",
         val_fraction: float = 0.1,
         val_blocks: int = 4,
@@ -187,6 +187,11 @@ class Dur360BEVDataModule(L.LightningDataModule):
             )
         # checked here, so a bad data.val_* value fails when the config is instantiated, before any data is read
         check_val_options(val_source, val_fraction, val_blocks, val_guard)
+        if not isinstance(load_lidar, bool) and load_lidar != "train":
+            raise ValueError(
+                f"data.load_lidar={load_lidar!r}: must be true (every split reads its LiDAR sweeps), false (none "
+                "does) or train (only the training split: distillation, whose teacher runs only in training)"
+            )
         if synthetic is not None and not isinstance(synthetic, Mapping):
             raise TypeError(
                 f"synthetic must be a mapping of generate() arguments or None, got {type(synthetic).__name__}"
@@ -216,9 +221,12 @@ class Dur360BEVDataModule(L.LightningDataModule):
             # checked here, so a bad data.class_map or data.label_limits fails when the config is instantiated
             "class_map": check_class_map(class_map),
             "label_limits": layout.LabelLimits.of(label_limits),
-            # LiDAR sweeps only when a model reads them (bev360.data.lidar, docs/distillation.md)
-            "load_lidar": bool(load_lidar),
         }
+        #: Which splits read their LiDAR sweeps: only when a model uses them (bev360.data.lidar,
+        #: docs/distillation.md); "train" for distillation, whose teacher runs only in training.
+        self.lidar_splits: tuple[str, ...] = (
+            ("train", "val", "test") if load_lidar is True else ("train",) if load_lidar == "train" else ()
+        )
         self.train_set: Dur360BEVDataset | None = None
         self.val_set: Dur360BEVDataset | None = None
         self.test_set: Dur360BEVDataset | None = None
@@ -281,12 +289,16 @@ class Dur360BEVDataModule(L.LightningDataModule):
 
     def _dataset(self, split: str) -> Dur360BEVDataset:
         return Dur360BEVDataset(
-            self.root, split=split, indices=self.split_indices()[split], **self.dataset_kwargs
+            self.root,
+            split=split,
+            indices=self.split_indices()[split],
+            load_lidar=split in self.lidar_splits,
+            **self.dataset_kwargs,
         )
 
     def setup(self, stage: str | None = None) -> None:
         """Build the datasets the stage needs: ``fit``: train + val; ``validate``: val; ``test``/``predict``: test."""
-        if self.dataset_kwargs["load_lidar"]:
+        if self.lidar_splits:
             problem = lidar_root_problem(self.root, self.version, self.synthetic)
             if problem is not None:
                 raise layout.DatasetLayoutError(problem, self.root, hint=False)
