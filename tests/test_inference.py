@@ -38,7 +38,9 @@ def test_the_loaded_network_is_the_trained_one(trained_run, tiny_dataset: Path, 
         ours = loaded.net(image)["seg"]
         theirs = objects["model"].eval()(image)["seg"]
     assert ours.shape == (2, 1, 40, 40)
-    assert torch.allclose(ours, theirs, atol=1e-5)
+    # atol 1e-4: eval's module runs channels_last (the lit module's default), load_model's net the default layout;
+    # on an AVX2-only CPU the two summation orders differ by up to 1.1e-5 (a wrong network differs by tenths)
+    assert torch.allclose(ours, theirs, atol=1e-4), float((ours - theirs).abs().max())
     # a network that predicts something: the equality is not 0 == 0
     assert 0 < int((ours > 0).sum()) < ours.numel()
     # what the run left beside the checkpoint: its record
