@@ -77,3 +77,21 @@ def test_the_probe_agrees_with_the_cpu_flags() -> None:
     expected = {"avx512bw", "avx512vl", "avx512dq"} <= flags
     config.cpu_has_fast_bf16.cache_clear()
     assert config.cpu_has_fast_bf16() is expected
+
+
+def test_a_torch_without_the_onednn_probe_falls_back_to_the_avx512_flag(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def missing() -> bool:
+        raise AttributeError("no such op")
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", missing)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_supported", lambda: True)
+    config.cpu_has_fast_bf16.cache_clear()
+    try:
+        assert config.cpu_has_fast_bf16() is True
+        monkeypatch.setattr(torch.cpu, "_is_avx512_supported", lambda: False)
+        config.cpu_has_fast_bf16.cache_clear()
+        assert config.cpu_has_fast_bf16() is False
+    finally:
+        config.cpu_has_fast_bf16.cache_clear()
