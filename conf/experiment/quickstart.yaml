@@ -2,8 +2,9 @@
 # CPU quickstart (`make train`): the synthetic set, a random-init ResNet-18, the dense sampler.
 # Sized for 2 CPU cores (bf16 autocast where the CPU has AVX-512 or AMX, else fp32: README "Precision on CPU"):
 # 320×640 frames, a sampler lattice of 100 × 100 cells at 1 m with 4 heights (a quarter of the reference's
-# cells), a 64-channel neck, BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at 0.5 m. Focal γ = 5: in
-# `make sweep` (3-epoch trials of this run) γ = 5 beat 2, 1 and 0 at every range; the reference's dense γ is 1.
+# cells), a 64-channel neck, BEV decoder and heads. Targets and IoUs stay on the benchmark's 200 × 200 grid at
+# 0.5 m. Focal γ = 5: in `make sweep` (3-epoch trials of this run, 3 seeds each) its lead over γ = 1 and 0 exceeds
+# the seed noise at every range, its lead over γ = 2 does not (README); the reference's dense γ is 1.
 defaults:
   - override /data: synthetic
   - override /backbone: resnet18
