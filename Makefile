@@ -5,7 +5,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
+# torch first, then everything else, from the lock (`make lock`); keep TORCH_PIN equal to requirements/torch.txt
 TORCH_PIN := torch==2.14.1 torchvision==0.29.1
+CONSTRAINTS := requirements/constraints.txt
+LOCK_ARGS ?=
 DATA_DIR ?= data/synthetic
 FRAMES ?= 480
 SEED ?= 0
@@ -25,10 +28,11 @@ STORAGE ?= sqlite:///logs/optuna/$(STUDY).db
 QUICK_SWEEP ?= trainer.max_epochs=3 'data.image_size=[192,384]' test=false
 RUNS ?= logs
 
-.PHONY: install test test-deps train data lint format clean help sweep sweep-grid report dashboard
+.PHONY: install lock test test-deps train data lint format clean help sweep sweep-grid report dashboard
 
 help:
-	@echo "make install  - create .venv and install bev360 with its dev extras (idempotent)"
+	@echo "make install  - create .venv and install bev360 with its dev extras, versions from $(CONSTRAINTS) (idempotent)"
+	@echo "make lock     - re-resolve $(CONSTRAINTS) from pyproject.toml, all extras (LOCK_ARGS=--upgrade: newest releases)"
 	@echo "make test     - run the test suite"
 	@echo "make train    - generate the synthetic set if missing, train the quickstart, evaluate"
 	@echo "make data     - generate the default synthetic dataset into $(DATA_DIR)"
@@ -44,18 +48,33 @@ $(VENV)/bin/python:
 NEED_FREE_GB ?= 8
 export PIP_NO_CACHE_DIR := 1
 
-$(STAMP): pyproject.toml | $(VENV)/bin/python
+# $(wildcard): a copy of the Makefile without the lock beside it (tests/test_makefile.py) still makes the stamp.
+$(STAMP): pyproject.toml $(wildcard $(CONSTRAINTS)) | $(VENV)/bin/python
 	@free=$$(df -Pk $(VENV) | awk 'NR==2 {print int($$4 / 1048576)}'); \
 	if [ "$$free" -lt $(NEED_FREE_GB) ] && ! $(PY) -c "import torch" 2>/dev/null; then \
 	  echo "error: $$free GB free on the disk of $(VENV); installing torch and the other dependencies needs about" \
 	       "$(NEED_FREE_GB) GB. Free some space (e.g. rm -rf ~/.cache/pip) or set NEED_FREE_GB=0 to try anyway." >&2; \
 	  exit 1; \
 	fi
-	$(PIP) install -q $(TORCH_PIN) || $(PIP) install -q "torch<2.15" "torchvision<0.30"
-	$(PIP) install -q -e ".[dev]" --config-settings editable_mode=compat
+	$(PIP) install -q $(TORCH_PIN) -c $(CONSTRAINTS) && lock="-c $(CONSTRAINTS)" || { \
+	  echo "warning: $(TORCH_PIN) does not install here (the lock is for Linux x86_64, Python 3.11): installing the" \
+	       "newest torch<2.15 and the other dependencies without $(CONSTRAINTS)" >&2; \
+	  $(PIP) install -q "torch<2.15" "torchvision<0.30" || exit 1; lock=""; }; \
+	$(PIP) install -q -e ".[dev]" $$lock --config-settings editable_mode=compat
 	@touch $(STAMP)
 
 install: $(STAMP)
+
+# The lock: pyproject.toml with every extra, resolved for Linux x86_64 and Python 3.11 around requirements/torch.txt.
+# Pins already in it are kept while they still fit (so a new extra only adds lines); LOCK_ARGS=--upgrade moves every
+# package to its newest release. Needs only uv, not an install: a pyproject.toml the old lock no longer fits still locks.
+$(VENV)/bin/uv: | $(VENV)/bin/python
+	$(PIP) install -q uv -c $(CONSTRAINTS)
+
+lock: $(VENV)/bin/uv
+	$(VENV)/bin/uv pip compile -q pyproject.toml --all-extras -c requirements/torch.txt --python-version 3.11 \
+	  --python-platform x86_64-manylinux_2_28 $(LOCK_ARGS) -o $(CONSTRAINTS)
+	@echo "$(CONSTRAINTS): $$(grep -c '==' $(CONSTRAINTS)) pinned packages; make install installs them"
 
 # System packages the tests drive for real: headless Chromium (report page) and PostgreSQL 15 (multi-worker
 # Optuna studies). Installed from Debian's packages when missing; skipped where apt-get is unavailable.

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 from bev360.runs import CONFIG_DIR, SWEEPS_DIR
+from helpers.ci import require_module
 
 REPO = Path(__file__).resolve().parents[1]
 
-tomllib = pytest.importorskip("tomllib") if sys.version_info >= (3, 11) else pytest.importorskip("tomli")
+tomllib = require_module("tomllib" if sys.version_info >= (3, 11) else "tomli", "pip install tomli")
 
 
 def _setuptools() -> dict:
@@ -35,3 +39,108 @@ def test_config_and_spec_folders_map_to_the_repository_ones():
     # in a checkout the code reads the repository's folders (an installed wheel reads its own copies)
     assert CONFIG_DIR == REPO / "conf" and SWEEPS_DIR == REPO / "sweeps"
     assert (CONFIG_DIR / "train.yaml").is_file() and (SWEEPS_DIR / "gamma_grid.yaml").is_file()
+
+
+# ---------------------------------------------------------------------------------------------- dependencies
+# Lightning 2.6.2 and 2.6.3 were malicious releases (GHSA-w37p-236h-pfx3, a credential stealer run on import);
+# 2.6.6 fixes code execution in load_from_checkpoint. Nothing below 2.6.6 may be installable.
+LIGHTNING_BAD = ("2.4.0", "2.6.1", "2.6.2", "2.6.3", "2.6.5")
+LOCK = REPO / "requirements" / "constraints.txt"
+
+
+def _requirements(pyproject: str, extras: bool = False) -> list[Requirement]:
+    project = tomllib.loads(pyproject)["project"]
+    deps = list(project["dependencies"])
+    if extras:
+        deps += [d for group in project.get("optional-dependencies", {}).values() for d in group]
+    return [Requirement(d) for d in deps]
+
+
+def _pins(lock: str) -> dict[str, str]:
+    """``name -> version`` of every ``name==version`` line of a constraints file (comments skipped)."""
+    pins = {}
+    for line in lock.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        req = Requirement(line)
+        (spec,) = req.specifier  # a lock line pins exactly one version
+        assert spec.operator == "==", f"{LOCK.name}: {line!r} is not a pin"
+        pins[canonicalize_name(req.name)] = spec.version
+    return pins
+
+
+def lightning_problems(pyproject: str) -> list[str]:
+    """What is wrong with pyproject's lightning requirement (empty: nothing)."""
+    (req,) = [r for r in _requirements(pyproject) if canonicalize_name(r.name) == "lightning"]
+    problems = [f"lightning{req.specifier} allows {v}" for v in LIGHTNING_BAD if req.specifier.contains(v)]
+    # named exclusions too, so a later lower floor cannot let the malicious releases back in
+    problems += [
+        f"lightning{req.specifier} lacks {x}"
+        for x in ("!=2.6.2", "!=2.6.3")
+        if x not in map(str, req.specifier)
+    ]
+    if not req.specifier.contains("2.6.6"):
+        problems.append(f"lightning{req.specifier} refuses 2.6.6, the fixed release")
+    return problems
+
+
+def lock_problems(pyproject: str, lock: str) -> list[str]:
+    """Every requirement of pyproject (all extras) that the lock does not pin, or pins outside its bounds."""
+    pins = _pins(lock)
+    problems = []
+    for req in _requirements(pyproject, extras=True):
+        version = pins.get(canonicalize_name(req.name))
+        if version is None:
+            problems.append(f"{req.name} is not pinned")
+        elif not req.specifier.contains(version, prereleases=True):
+            problems.append(f"{req.name}=={version} is outside {req.specifier}")
+    return problems
+
+
+def test_lightning_excludes_the_malicious_releases_and_everything_below_the_fix():
+    assert lightning_problems((REPO / "pyproject.toml").read_text()) == []
+
+
+@pytest.mark.parametrize(
+    "spec, problem",
+    [
+        ("lightning>=2.4", "allows 2.6.2"),
+        ("lightning>=2.6.1,!=2.6.2,!=2.6.3", "allows 2.6.1"),
+        ("lightning>=2.6.6,!=2.6.3", "lacks !=2.6.2"),
+        ("lightning>=2.7", "refuses 2.6.6"),
+    ],
+)
+def test_a_weaker_lightning_requirement_is_caught(spec, problem):
+    pyproject = (REPO / "pyproject.toml").read_text()
+    (line,) = [ln for ln in pyproject.splitlines() if ln.strip().startswith('"lightning')]
+    injected = pyproject.replace(line, f'    "{spec}",')
+    assert any(problem in p for p in lightning_problems(injected)), lightning_problems(injected)
+
+
+def test_the_lock_pins_every_dependency_and_extra_within_its_bounds():
+    assert lock_problems((REPO / "pyproject.toml").read_text(), LOCK.read_text()) == []
+    lightning = next(r for r in _requirements((REPO / "pyproject.toml").read_text()) if r.name == "lightning")
+    assert lightning.specifier.contains(_pins(LOCK.read_text())["lightning"])
+
+
+def test_a_lock_missing_a_package_or_pinning_a_bad_lightning_is_caught():
+    pyproject, lock = (REPO / "pyproject.toml").read_text(), LOCK.read_text()
+    no_timm = "\n".join(ln for ln in lock.splitlines() if not ln.startswith("timm=="))
+    assert lock_problems(pyproject, no_timm) == ["timm is not pinned"]
+    bad = re.sub(r"(?m)^lightning==.*$", "lightning==2.6.3", lock)
+    assert lock_problems(pyproject, bad) == ["lightning==2.6.3 is outside !=2.6.2,!=2.6.3,>=2.6.6"]
+
+
+def test_the_lock_is_uv_output_for_every_extra_around_the_torch_make_install_pins():
+    header = LOCK.read_text().splitlines()[:2]
+    assert header[0] == "# This file was autogenerated by uv via the following command:"
+    assert "uv pip compile pyproject.toml --all-extras -c requirements/torch.txt" in header[1]
+    assert "--python-version 3.11" in header[1] and "-o requirements/constraints.txt" in header[1]
+    torch_txt = [
+        ln for ln in (REPO / "requirements" / "torch.txt").read_text().splitlines() if ln and ln[0] != "#"
+    ]
+    (makefile_pin,) = re.findall(r"(?m)^TORCH_PIN := (.*)$", (REPO / "Makefile").read_text())
+    assert makefile_pin.split() == torch_txt == ["torch==2.14.1", "torchvision==0.29.1"]
+    pins = _pins(LOCK.read_text())
+    assert (pins["torch"], pins["torchvision"]) == ("2.14.1", "0.29.1")
