@@ -12,8 +12,10 @@ import torch
 from matplotlib import colormaps
 
 from bev360 import viz
+from bev360.data.images import raw_to_upright
 from bev360.geometry.camera import DualFisheyeCamera
 from bev360.geometry.grid import BEVGrid
+from bev360.predict import PredictionWriter
 
 
 def test_box_corners_axis_aligned_and_rotated():
@@ -138,7 +140,7 @@ def test_probability_block_lands_where_the_axes_say():
     row, col = pic.pixel_of("prob", BLOCK_X, BLOCK_Y)
     row0, col0 = pic.pixel_of("prob", 0.0, 0.0)
     assert row < row0 and col > col0
-    assert _close(_at(pic, "prob", 0.0, 0.0), (255, 255, 255))  # the ego marker
+    assert _close(_at(pic, "prob", 0.0, 0.0), viz.EGO_COLOUR)  # the ego marker
     assert pic.titles["prob"] == "P(vehicle)" and pic.titles["input"] == "input (128×64 px)"
     assert pic.titles["mask"] == "vehicle: P > 0.5 (16 cells)"
     assert pic.legend == ("vehicle (P > 0.5)", "ego vehicle (forward up)", "range squares 100/50/20 m")
@@ -288,3 +290,111 @@ def test_the_input_panel_names_the_size_of_the_frame_as_read():
     assert viz.render_prediction(small, prob, grid).titles["input"] == "input (128×64 px)"
     named = viz.render_prediction(small, prob, grid, input_size=(2048, 1024))
     assert named.titles["input"] == "input (2048×1024 px)"
+
+
+# ---------------------------------------------------------------------------------------------- readability
+#: The marks drawn over a BEV map (the range squares' labels, the scale bar and its label) and how many pixels
+#: around a mark's own extent its outline reaches: text's halo lies between its glyphs, inside its box.
+MARKS = {"range 100 m": 0, "range 50 m": 0, "range 20 m": 0, "scale bar": 2, "scale label": 0}
+
+
+def _dark_and_light(pic: viz.Picture, panel: str, mark: str) -> tuple[bool, bool]:
+    """Whether the mark's box (widened by ``MARKS[mark]`` px each side) holds a very dark pixel (every channel
+    < 60) and a light one (every channel > 150): over viridis yellow (blue 37) the light pixel is the mark's own,
+    over the near-white mask the dark one is its outline's."""
+    r0, r1, c0, c1 = pic.marks[panel][mark]
+    pad = MARKS[mark]
+    box = pic.image[r0 - pad : r1 + pad, c0 - pad : c1 + pad].reshape(-1, 3).astype(int)
+    assert r1 > r0 and c1 > c0, f"{panel}/{mark}: empty box {pic.marks[panel][mark]}"
+    return bool((box.max(axis=1) < 60).any()), bool((box.min(axis=1) > 150).any())
+
+
+@pytest.mark.parametrize("grid", [GRID, BEVGrid()], ids=["40x40", "200x200"])
+def test_marks_stay_readable_over_a_map_predicted_everywhere(grid: BEVGrid):
+    # P = 1 everywhere: the probability panel is viridis yellow, the thresholded one MASK_COLOUR (near white).
+    pic = viz.render_prediction(np.zeros((64, 128, 3), np.uint8), np.ones(grid.shape, np.float32), grid)
+    for panel in ("prob", "mask"):
+        assert set(MARKS) | {"ego"} <= set(pic.marks[panel])
+        for mark in MARKS:
+            # Light text or bar with a dark halo: both extremes, neither of which the cells below take.
+            assert _dark_and_light(pic, panel, mark) == (True, True), (panel, mark)
+
+
+def test_without_the_halo_the_marks_vanish_over_predicted_cells(monkeypatch):
+    # The fault the halo fixes, injected: light marks over the near-white thresholded map hold nothing dark.
+    monkeypatch.setattr(viz, "HALO", ())
+    pic = viz.render_prediction(np.zeros((64, 128, 3), np.uint8), np.ones(GRID.shape, np.float32), GRID)
+    for mark in MARKS:
+        assert not _dark_and_light(pic, "mask", mark)[0], mark
+
+
+def _distance(a, b) -> float:
+    return float(np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float)).max())
+
+
+def test_the_ego_marker_takes_a_colour_no_prediction_takes():
+    cmap = colormaps[viz.PROB_CMAP]
+    map_colours = [np.array(cmap(v)[:3]) * 255 for v in np.linspace(0.0, 1.0, 256)]
+    map_colours += [viz.MASK_COLOUR, viz.BEV_BACKGROUND, viz.TP_COLOUR, viz.FP_COLOUR, viz.FN_COLOUR]
+    assert min(_distance(viz.EGO_COLOUR, c) for c in map_colours) > 100
+    pic = viz.render_prediction(np.zeros((64, 128, 3), np.uint8), np.ones(GRID.shape, np.float32), GRID)
+    for panel in ("prob", "mask"):
+        assert _close(_at(pic, panel, 0.0, 0.0), viz.EGO_COLOUR)  # its fill, over a predicted cell
+        r0, r1, c0, c1 = pic.marks[panel]["ego"]
+        box = pic.image[r0:r1, c0:c1].reshape(-1, 3).astype(int)
+        assert (box.max(axis=1) < 60).any()  # its black outline
+    assert pic.legend[1] == "ego vehicle (forward up)"
+
+
+def _raw_with_corner_marks() -> np.ndarray:
+    """A raw 64 × 128 dual-fisheye frame: red at the top left of the left square, green at the top left of the
+    right square (the sideways layout the camera records)."""
+    raw = np.zeros((64, 128, 3), np.uint8)
+    raw[:12, :12] = (255, 0, 0)
+    raw[:12, 64:76] = (0, 255, 0)
+    return raw
+
+
+def _centroid(image: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+    rows, cols = np.nonzero(np.all(np.abs(image.astype(int) - colour) <= 30, axis=-1))
+    assert rows.size, f"no {colour} pixel in the picture"
+    return np.array([rows.mean(), cols.mean()])
+
+
+def test_the_input_panel_shows_a_raw_frame_upright():
+    raw, prob = _raw_with_corner_marks(), np.zeros(GRID.shape, np.float32)
+    shown = viz.prediction_picture(raw, prob, GRID, input_format="dual_fisheye")
+    # The same picture as of the frame raw_to_upright makes (what the dataset and the network see) ...
+    np.testing.assert_array_equal(shown, viz.prediction_picture(raw_to_upright(raw), prob, GRID))
+    # ... which is not the raw frame as it is: the left square turned clockwise, the right one counter-clockwise.
+    sideways = viz.prediction_picture(raw, prob, GRID)
+    assert not np.array_equal(shown, sideways)
+    red, green = _centroid(shown, (255, 0, 0)), _centroid(shown, (0, 255, 0))
+    assert red[0] < green[0] - 100  # red at the top, green at the bottom of the panel
+    assert 0 < green[1] - red[1] < 60  # both beside the seam between the lenses
+    red_raw, green_raw = _centroid(sideways, (255, 0, 0)), _centroid(sideways, (0, 255, 0))
+    assert abs(red_raw[0] - green_raw[0]) < 1 and green_raw[1] - red_raw[1] > 200  # the sideways layout
+    assert viz.render_prediction(raw, prob, GRID, input_format="dual_fisheye").titles["input"] == (
+        "input (128×64 px)"
+    )
+
+
+def test_upright_frames_and_panoramas_are_shown_as_they_are():
+    frame, prob = _raw_with_corner_marks(), np.zeros(GRID.shape, np.float32)
+    plain = viz.prediction_picture(frame, prob, GRID)
+    np.testing.assert_array_equal(viz.prediction_picture(frame, prob, GRID, input_format="upright"), plain)
+    np.testing.assert_array_equal(viz.prediction_picture(frame, prob, GRID, input_format="equirect"), plain)
+    with pytest.raises(
+        ValueError, match=r"prediction_picture: input_format='fisheye': expected one of upright"
+    ):
+        viz.prediction_picture(frame, prob, GRID, input_format="fisheye")
+
+
+def test_predict_draws_its_raw_frames_upright(tmp_path: Path):
+    # What python -m bev360.predict does with a frame it read (input_format=dual_fisheye, its default).
+    raw, prob = _raw_with_corner_marks(), np.zeros(GRID.shape, np.float32)
+    writer = PredictionWriter(tmp_path, GRID, input_format="dual_fisheye")
+    expected = viz.prediction_picture(raw_to_upright(raw), prob, GRID, title="frame", input_size=(1280, 640))
+    np.testing.assert_array_equal(writer.picture(raw, prob, "frame", (1280, 640)), expected)
+    panorama = PredictionWriter(tmp_path, GRID, input_format="equirect").picture(raw, prob, "frame")
+    np.testing.assert_array_equal(panorama, viz.prediction_picture(raw, prob, GRID, title="frame"))

@@ -13,11 +13,21 @@ BEV panels
   docs/reference.md#bev-grid, ``BEVGrid.metric_to_pixel``); the horizontal axis therefore reads +y at the
   left edge and −y at the right.
 * Dashed squares mark the evaluation crops (``BEVGrid.crop``; 100/50/20 m by default), each labelled with
-  its side; the ego vehicle is a white arrow-shaped marker at the origin pointing forward (a symbol, 6 % of
-  the panel side long, not to scale); a scale bar sits in the lower right; probability and heat maps have a
-  colour bar; a legend below the panels names every colour.
+  its side; the ego vehicle is an arrow-shaped marker at the origin pointing forward (a symbol, 6 % of the
+  panel side long, not to scale) in ``EGO_COLOUR``, a colour no map takes, outlined in black; a scale bar sits
+  in the lower right; probability and heat maps have a colour bar; a legend below the panels names every colour.
+* Every label and the scale bar drawn over the map (light on dark) carry a dark halo (``HALO``), so they stay
+  readable over any cell, a predicted white or yellow one included.
 * ``render_prediction``, ``render_validation`` and ``render_sample`` return a ``Picture``: the array and,
-  per BEV panel, the transform from metres to its pixels (``Picture.pixel_of``).
+  per BEV panel, the transform from metres to its pixels (``Picture.pixel_of``) and where its marks lie
+  (``Picture.marks``).
+
+Input frames
+------------
+The input panel shows the frame upright, as the network sees it and as the training pictures show it: a raw
+dual-fisheye frame (``input_format="dual_fisheye"``, what ``python -m bev360.predict`` reads) is turned upright
+by ``bev360.data.images.raw_to_upright``; an upright frame (a dataset item) and an equirectangular panorama are
+shown as they are.
 
 Colours
 -------
@@ -39,14 +49,15 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from matplotlib import patheffects
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.font_manager import FontProperties
 from matplotlib.image import AxesImage
 from matplotlib.patches import Patch, Polygon, Rectangle
-from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
+from bev360.data.images import raw_to_upright
 from bev360.geometry.camera import DualFisheyeCamera
 from bev360.geometry.grid import REFERENCE_RANGES_M, BEVGrid
 
@@ -58,6 +69,9 @@ __all__ = [
     "FN_COLOUR",
     "MASK_COLOUR",
     "BEV_BACKGROUND",
+    "EGO_COLOUR",
+    "HALO",
+    "INPUT_FORMATS",
     "PROB_CMAP",
     "BOX_EDGES",
     "Picture",
@@ -87,6 +101,13 @@ FP_COLOUR = (230, 50, 40)
 FN_COLOUR = (50, 120, 255)
 MASK_COLOUR = (235, 235, 235)
 BEV_BACKGROUND = (22, 22, 26)
+#: The ego marker's fill: a magenta no map colour takes (viridis, the masks, TP/FP/FN), outlined in black.
+EGO_COLOUR = (255, 0, 200)
+#: The dark outline under light text and the scale bar, so they read over a light cell as over a dark one.
+HALO = (patheffects.withStroke(linewidth=1.8, foreground="black"),)
+#: How the frame given to ``prediction_picture`` is laid out: ``upright`` (as a dataset item), the raw camera
+#: frame ``dual_fisheye`` (turned upright for the picture) or an ``equirect`` panorama (shown as it is).
+INPUT_FORMATS = ("upright", "dual_fisheye", "equirect")
 #: Matplotlib colour map of probabilities and heat maps (0 → dark purple, 1 → yellow).
 PROB_CMAP = "viridis"
 
@@ -204,6 +225,21 @@ def _frame(image: np.ndarray | torch.Tensor, where: str) -> np.ndarray:
     return to_rgb8(image)
 
 
+def _upright(frame: np.ndarray, input_format: str, where: str) -> np.ndarray:
+    """The frame as the input panel shows it: a raw dual-fisheye frame turned upright, any other as it is."""
+    if input_format not in INPUT_FORMATS:
+        raise ValueError(
+            f"{where}: input_format={input_format!r}: expected one of {', '.join(INPUT_FORMATS)}"
+        )
+    if input_format != "dual_fisheye":
+        return frame
+    h, w = frame.shape[:2]
+    if w != 2 * h:
+        # A display copy a pixel off 2:1 (rounding when it was shrunk): the two lens squares are what matter.
+        frame = cv2.resize(frame, (2 * h, h), interpolation=cv2.INTER_AREA)
+    return raw_to_upright(frame)
+
+
 def _bev_map(values: np.ndarray | torch.Tensor, name: str, where: str, grid: BEVGrid) -> np.ndarray:
     """One (R, C) map on ``grid`` as float32; another number of axes or another shape is a ValueError."""
     arr = _array(values)
@@ -296,6 +332,7 @@ class _Layout:
     colorbars: dict[str, tuple[tuple[int, int, int, int], str]] = field(default_factory=dict)
     titles: dict[str, str] = field(default_factory=dict)
     legend: tuple[str, ...] = ()
+    marks: dict[str, dict[str, Artist]] = field(default_factory=dict)
 
     def axes(self, key: str) -> Axes:
         return _add_axes(self.fig, self.rects[key])
@@ -406,6 +443,7 @@ def _bev_axes(
     if ylabel:
         ax.set_ylabel("x: forward (m)", fontsize=_FONT, labelpad=1)
     ax.tick_params(labelsize=_FONT - 1, length=2, pad=1)
+    marks = layout.marks.setdefault(key, {})
     for side, rows, cols in ranges:
         x_top, y_left = grid.pixel_to_metric(rows.start, cols.start)
         x_bottom, y_right = grid.pixel_to_metric(rows.stop, cols.stop)
@@ -418,9 +456,10 @@ def _bev_axes(
                 edgecolor=_RANGE_COLOUR,
                 linestyle=(0, (4, 3)),
                 linewidth=0.9,
+                path_effects=[patheffects.withStroke(linewidth=1.8, foreground="black")],
             )
         )
-        ax.annotate(
+        marks[f"range {side:g} m"] = ax.annotate(
             f"{side:g} m",
             (y_left, x_top),
             xytext=(2, -2),
@@ -429,6 +468,7 @@ def _bev_axes(
             va="top",
             fontsize=_FONT - 1.5,
             color=_RANGE_COLOUR,
+            path_effects=list(HALO),
         )
     # The ego vehicle: an arrow-shaped marker at the origin pointing forward, 6 % of the panel side long.
     length = 0.12 * ex
@@ -440,22 +480,35 @@ def _bev_axes(
         (0.0, length / 2),
         (half, length / 6),
     ]
-    ax.add_patch(Polygon(ego, closed=True, facecolor="white", edgecolor="black", linewidth=0.6, zorder=4))
+    marks["ego"] = ax.add_patch(
+        Polygon(ego, closed=True, facecolor=_rgb(EGO_COLOUR), edgecolor="black", linewidth=1.0, zorder=4)
+    )
+    # The scale bar in the lower right corner (x axis runs from +y on the left to -y on the right), its length
+    # written above it; both white with the dark halo.
     bar = _nice_length(0.4 * ey)
-    ax.add_artist(
-        AnchoredSizeBar(
-            ax.transData,
+    inset, thick = 0.05 * ey, 0.02 * ex
+    marks["scale bar"] = ax.add_patch(
+        Rectangle(
+            (-ey + inset, -ex + inset),
             bar,
-            f"{bar:g} m",
-            "lower right",
-            pad=0.3,
-            borderpad=0.2,
-            sep=2,
-            frameon=False,
-            color="white",
-            size_vertical=0.02 * ex,
-            fontproperties=FontProperties(size=_FONT - 1),
+            thick,
+            facecolor="white",
+            edgecolor="none",
+            path_effects=list(HALO),
+            zorder=5,
         )
+    )
+    marks["scale label"] = ax.annotate(
+        f"{bar:g} m",
+        (-ey + inset + bar / 2, -ex + inset + thick),
+        xytext=(0, 2),
+        textcoords="offset points",
+        ha="center",
+        va="bottom",
+        fontsize=_FONT - 1,
+        color="white",
+        path_effects=list(HALO),
+        zorder=5,
     )
     return ax, im
 
@@ -466,7 +519,9 @@ def _patch(colour: tuple[int, int, int], label: str) -> Patch:
 
 def _bev_handles(ranges: Sequence[tuple[float, slice, slice]]) -> list[Patch]:
     """Legend entries every BEV picture shares: the ego marker and the range squares."""
-    handles = [Patch(facecolor="white", edgecolor="black", linewidth=0.6, label="ego vehicle (forward up)")]
+    handles = [
+        Patch(facecolor=_rgb(EGO_COLOUR), edgecolor="black", linewidth=0.8, label="ego vehicle (forward up)")
+    ]
     if ranges:
         sides = "/".join(f"{side:g}" for side, _, _ in ranges)
         handles.append(
@@ -505,12 +560,16 @@ class Picture:
     to image pixels ``(col, row, 1)`` (continuous: pixel i covers [i, i + 1)), read from the axes'
     ``transData`` after drawing. ``titles`` holds every panel's title by name (the BEV panels and the
     ``"input"`` or ``"frame"`` panel), ``legend`` the labels of the legend below the panels, in order.
+    ``marks`` maps each BEV panel's name to the boxes ``(row0, row1, col0, col1)`` (image pixels, end
+    exclusive) of what is drawn over its map: ``"ego"``, ``"scale bar"``, ``"scale label"`` and
+    ``"range <side> m"`` (each range square's label).
     """
 
     image: np.ndarray
     panels: Mapping[str, np.ndarray]
     titles: Mapping[str, str]
     legend: tuple[str, ...]
+    marks: Mapping[str, Mapping[str, tuple[int, int, int, int]]] = field(default_factory=dict)
 
     def pixel_of(self, panel: str, x_m: Any, y_m: Any) -> tuple[np.ndarray, np.ndarray]:
         """(row, col) in ``image`` of the point ``x_m`` metres forward, ``y_m`` metres left, in ``panel``."""
@@ -528,7 +587,25 @@ def _finish(layout: _Layout, bev: Mapping[str, Axes]) -> Picture:
     # Display coordinates grow upwards from the bottom left; array rows grow downwards from the top.
     flip = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, image.shape[0]], [0.0, 0.0, 1.0]])
     panels = {key: flip @ ax.transData.get_affine().get_matrix() for key, ax in bev.items()}
-    return Picture(image=image, panels=panels, titles=dict(layout.titles), legend=layout.legend)
+    renderer = layout.canvas.get_renderer()
+    marks = {
+        key: {
+            name: _box(artist, renderer, image.shape[0]) for name, artist in layout.marks.get(key, {}).items()
+        }
+        for key in bev
+    }
+    return Picture(image=image, panels=panels, titles=dict(layout.titles), legend=layout.legend, marks=marks)
+
+
+def _box(artist: Artist, renderer: Any, height: int) -> tuple[int, int, int, int]:
+    """An artist's drawn extent as image pixels ``(row0, row1, col0, col1)``, end exclusive."""
+    b = artist.get_window_extent(renderer)
+    return (
+        int(np.floor(height - b.y1)),
+        int(np.ceil(height - b.y0)),
+        int(np.floor(b.x0)),
+        int(np.ceil(b.x1)),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the pictures
@@ -540,10 +617,12 @@ def render_prediction(
     title: str | None = None,
     ranges_m: Sequence[float] = REFERENCE_RANGES_M,
     input_size: tuple[int, int] | None = None,
+    input_format: str = "upright",
 ) -> Picture:
     """``prediction_picture`` with the panel transforms: BEV panels ``"prob"`` and ``"mask"``."""
     where = "prediction_picture"
-    frame = _frame(image, where)
+    given = _frame(image, where)
+    frame = _upright(given, input_format, where)
     p = _bev_map(prob, "prob", where, grid)
     if not 0.0 <= float(threshold) <= 1.0:
         raise ValueError(f"{where}: threshold must be a probability in [0, 1], got {threshold}")
@@ -556,7 +635,7 @@ def render_prediction(
         ],
         title,
     )
-    w, h = input_size if input_size is not None else (frame.shape[1], frame.shape[0])
+    w, h = input_size if input_size is not None else (given.shape[1], given.shape[0])
     _frame_axes(layout, "input", frame, f"input ({w}×{h} px)")
     ax_prob, im = _bev_axes(
         layout, "prob", p, grid, ranges, "P(vehicle)", True, cmap=PROB_CMAP, vmin=0.0, vmax=1.0
@@ -581,18 +660,21 @@ def prediction_picture(
     title: str | None = None,
     ranges_m: Sequence[float] = REFERENCE_RANGES_M,
     input_size: tuple[int, int] | None = None,
+    input_format: str = "upright",
 ) -> np.ndarray:
     """RGB uint8 (416, 1318, 3) picture of one prediction: ``input | P(vehicle) | vehicle > threshold``.
 
     ``image``: the input frame as the user gave it, RGB uint8 (H, W, 3) of any size or a (3, H, W) float
-    tensor in [0, 1]; it is shrunk to its 560 × 280 px panel, aspect kept. ``input_size`` (W, H): the size the
-    panel title gives, when ``image`` is already a reduced copy of the frame (default: ``image``'s own). ``prob``: the (R, C) vehicle
-    probability on ``grid``. A cell is a vehicle when ``prob > threshold``. The size is the same for every
-    input, so the pictures of a video's frames stack into one mp4. Raises ValueError naming the argument and
-    its shape for an image that is not HWC/CHW RGB, a ``prob`` that is not 2-D or not ``grid.shape``, a
-    threshold outside [0, 1] and ``ranges_m`` that do not fit the grid.
+    tensor in [0, 1], laid out as ``input_format`` says (``INPUT_FORMATS``; a raw ``dual_fisheye`` frame is
+    shown upright, ``raw_to_upright``); it is shrunk to its 560 × 280 px panel, aspect kept. ``input_size``
+    (W, H): the size the panel title gives, when ``image`` is already a reduced copy of the frame (default:
+    ``image``'s own). ``prob``: the (R, C) vehicle probability on ``grid``. A cell is a vehicle when
+    ``prob > threshold``. The size is the same for every input, so the pictures of a video's frames stack into
+    one mp4. Raises ValueError naming the argument and its shape for an image that is not HWC/CHW RGB, a
+    ``prob`` that is not 2-D or not ``grid.shape``, a threshold outside [0, 1], an unknown ``input_format``
+    and ``ranges_m`` that do not fit the grid.
     """
-    return render_prediction(image, prob, grid, threshold, title, ranges_m, input_size).image
+    return render_prediction(image, prob, grid, threshold, title, ranges_m, input_size, input_format).image
 
 
 def render_validation(
