@@ -1,6 +1,10 @@
 """The report page and its HTML fragments, rendered from the Jinja2 templates in ``templates/`` with
 autoescape on: every value from a run record or a study is escaped, only the figures' SVG (Matplotlib's
-output) and the pictures' data URIs go in as they are."""
+output) and the pictures' data URIs go in as they are.
+
+Each BEV picture shows as a small thumbnail (``PICTURE_MAX_SIDE``) wrapped in a link to the picture file itself,
+full size, as a data URI too, so the page stays one offline file; a click opens it in a new tab (the page's
+script hands it to the browser as a Blob URL, since browsers refuse to open ``data:`` links as pages)."""
 
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ from bev360.report.tables import (
 )
 
 PICTURE_MAX_SIDE = 256
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DEFAULT_TITLE = "bev360 — IoU per range"
 #: (record key, column heading, format spec) of the best-runs and trials tables.
 RUN_COLUMNS = (
@@ -155,11 +160,31 @@ def picture_data_uri(path: str, max_side: int = PICTURE_MAX_SIDE) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
+def picture_full_uri(path: str) -> tuple[str, tuple[int, int]]:
+    """A picture file at full size as a data URI (a PNG's own bytes, any other format re-encoded as PNG) and its
+    size (W, H) in pixels."""
+    import cv2
+    import numpy as np
+
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise ValueError("not a readable image")
+    if data[:8].tobytes() != _PNG_SIGNATURE:
+        ok, buf = cv2.imencode(".png", img)
+        if not ok:
+            raise ValueError("PNG encoding failed")
+        data = buf
+    size = (int(img.shape[1]), int(img.shape[0]))
+    return "data:image/png;base64," + base64.b64encode(data.tobytes()).decode("ascii"), size
+
+
 def _pictures(
     records: Sequence[Mapping[str, Any]], limit: int, issues: list[dict[str, Any]]
-) -> list[dict[str, str]]:
-    """Up to ``limit`` distinct BEV pictures as ``{uri, caption}``; unreadable ones are listed in ``issues``."""
-    figures: list[dict[str, str]] = []
+) -> list[dict[str, Any]]:
+    """Up to ``limit`` distinct BEV pictures as ``{uri, full, size, caption}`` (thumbnail, full-size data URI,
+    full size (W, H)); unreadable ones are listed in ``issues``."""
+    figures: list[dict[str, Any]] = []
     seen: set[str] = set()
     for r in records:
         pic = r.get("bev_picture")
@@ -168,6 +193,7 @@ def _pictures(
         seen.add(pic)
         try:
             uri = picture_data_uri(pic)
+            full, size = picture_full_uri(pic)
         except (OSError, ValueError) as err:
             note(issues, pic, f"BEV picture left out: {err}", kind="picture")
             continue
@@ -175,7 +201,7 @@ def _pictures(
             f"{r.get('sampler') or '?'} · {r.get('backbone') or '?'}, γ={fmt(r.get('gamma'), 'g')}, "
             f"seed {fmt(r.get('seed'))}: IoU_100 {fmt(r.get('iou_100'), '.2f', 100.0)} %"
         )
-        figures.append({"uri": uri, "caption": caption})
+        figures.append({"uri": uri, "full": full, "size": size, "caption": caption})
     return figures
 
 

@@ -4,7 +4,8 @@ Each function returns one ``<svg class="plot" data-plot=NAME>`` element, ready t
 notebook cell (``IPython.display.SVG``). Text stays text (``svg.fonttype: none``) and every id inside a figure
 is salted with its name, so several figures can share one HTML document without their ids colliding.
 The points of configuration ``i`` sit in the group ``<g id="NAME-s<i>">``, one ``<use>`` each, and the error
-bars of the γ plots (95 % intervals of the mean) in ``<g id="NAME-e<i>">``, one path each.
+bars of the γ plots (95 % intervals of the mean, clipped to the 0–100 % an IoU can take) in
+``<g id="NAME-e<i>">``, one path each.
 """
 
 from __future__ import annotations
@@ -71,6 +72,15 @@ def _svg(fig: Figure, name: str, label: str) -> Markup:
     return Markup(svg.replace("<svg", "<svg" + attrs, 1))
 
 
+def whiskers(mean: float, ci: float | None) -> tuple[float, float]:
+    """The (below, above) lengths of an IoU error bar in percent: the interval ``mean ± ci`` (fractions) clipped
+    to [0, 100] %, which an IoU cannot leave; NaN (no bar drawn) for a single run."""
+    if ci is None:
+        return float("nan"), float("nan")
+    centre = 100 * mean
+    return centre - max(0.0, centre - 100 * ci), min(100.0, centre + 100 * ci) - centre
+
+
 def _empty(name: str, title: str, message: str) -> Markup:
     fig = Figure(figsize=(WIDTH_IN, 1.0))
     fig.suptitle(title, fontsize=10, fontweight="bold")
@@ -80,8 +90,8 @@ def _empty(name: str, title: str, message: str) -> Markup:
 
 def gamma_plot_svg(table: GammaTable, key: str = "iou_100") -> Markup:
     """An SVG line plot of one range's IoU (%) against γ, a line per configuration; the error bars are the 95 %
-    interval of the mean over seeds (Student t, ``Cell.ci``), the figure's question being whether a γ effect
-    exceeds seed noise."""
+    interval of the mean over seeds (Student t, ``Cell.ci``) clipped to [0, 100] % (``whiskers``), the figure's
+    question being whether a γ effect exceeds seed noise."""
     if key not in IOU_KEYS:
         raise ValueError(f"gamma_plot_svg: key must be one of {IOU_KEYS}, got {key!r}")
     name, title = f"gamma-{key}", f"{RANGE_LABELS[key]} against focal-loss γ"
@@ -98,10 +108,11 @@ def gamma_plot_svg(table: GammaTable, key: str = "iou_100") -> Markup:
             if not points:
                 continue
             # NaN error bars are not drawn: a single run has no spread to show.
+            below, above = zip(*(whiskers(cell.mean, cell.ci) for _, cell in points), strict=True)
             drawn = ax.errorbar(
                 [g for g, _ in points],
                 [100 * cell.mean for _, cell in points],
-                yerr=[float("nan") if cell.ci is None else 100 * cell.ci for _, cell in points],
+                yerr=[list(below), list(above)],
                 color=colour(i),
                 marker="o",
                 markersize=5,
