@@ -34,6 +34,9 @@ stride: 1
 limit: null
 # Lightning's progress bar
 progress: true
+# most pixels an input frame may hold (64 Mpx: an 8192 x 4096 panorama twice over); an image whose header declares
+# more is refused before it is decoded
+max_pixels: 67108864
 video:
   # frame rate of bev.mp4; null: the input's (divided by stride)
   fps: null
@@ -55,7 +58,7 @@ hydra:
 
       python -m bev360.predict ckpt_path=PATH input=PATH out=DIR [input_format=dual_fisheye|equirect]
           [batch_size=4] [device=auto|cpu|cuda|mps] [precision=32-true] [threshold=0.5] [png=true]
-          [stride=1] [limit=null] [overwrite=false] [video.fps=null] [num_workers=0]
+          [stride=1] [limit=null] [overwrite=false] [video.fps=null] [num_workers=0] [max_pixels=67108864]
     footer: |
       Outputs in out: <stem>.npz (seg: P(vehicle) float32 (R, C), center, offset, mask, grid rows/cols/resolution/
       extent), <stem>.png (input, P(vehicle), thresholded map), bev.mp4 for a video, summary.json.

@@ -21,13 +21,21 @@ from hydra.core.global_hydra import GlobalHydra
 
 from bev360.data import layout
 from bev360.data.dataset import Dur360BEVDataset
-from bev360.data.frames import EmptyInputError, FrameShapeError, InputError
+from bev360.data.frames import EmptyInputError, FrameShapeError, FrameTooLargeError, InputError
 from bev360.inference import load_model
 from bev360.lit_module import CONFIG_KEY
-from bev360.predict import SUMMARY_FILE, VIDEO_FILE, missing_options, predict
+from bev360.predict import (
+    SUMMARY_FILE,
+    VIDEO_FILE,
+    OutputError,
+    command_line_problems,
+    missing_options,
+    predict,
+)
 from bev360.registry import UnregisteredTargetError
 from helpers.ci import REPO, marker_node
 from helpers.config import TINY_IMAGE, compose_config
+from helpers.images import declared_png
 
 #: Frames of the tiny set the tests predict (its first four, all in the training split).
 FRAMES = 4
@@ -635,3 +643,102 @@ def test_a_missing_checkpoint_or_input_is_one_line_and_creates_no_output_folder(
     assert proc.stderr.startswith(f"error: {missing}={paths[missing]}: no such file or folder"), proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists() and not any(cwd.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------- more bad input
+def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``python -m bev360.predict ARGS`` from ``cwd``, as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "bev360.predict", *args],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_a_small_png_declaring_a_huge_frame_is_refused_before_it_is_decoded(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = tmp_path / "frames"
+    shutil.copytree(raw_frames, folder)
+    huge = declared_png(folder / "huge.png", 20000, 10000)
+    assert huge.stat().st_size < 1024
+    decoded: list[int] = []
+    decode = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: decoded.append(len(buf)) or decode(buf, flags))
+    with pytest.raises(FrameTooLargeError, match=r"huge\.png: .*20000 × 10000 .*max_pixels=67108864"):
+        run_predict(folder)
+    assert not decoded
+    assert not list((tmp_path / "out").glob("*.npz"))
+
+
+def test_max_pixels_sets_the_limit_and_is_checked(run_predict: PredictFn, raw_frames: Path) -> None:
+    with pytest.raises(FrameTooLargeError, match=rf"{layout.stem(0)}\.png: .*128 × 64 .*max_pixels=8000"):
+        run_predict(raw_frames, "max_pixels=8000")
+    with pytest.raises(ValueError, match=r"max_pixels=0: expected an integer >= 1"):
+        run_predict(raw_frames, "max_pixels=0")
+
+
+def test_out_naming_a_file_is_refused_in_one_line_naming_out(
+    run_predict: PredictFn, raw_frames: Path, tmp_path: Path
+) -> None:
+    target = tmp_path / "results.txt"
+    target.write_text("kept\n")
+    with pytest.raises(
+        OutputError, match=r"^out=.*results\.txt: it is a file.*pass a new or existing folder$"
+    ):
+        run_predict(raw_frames, out=target)
+    with pytest.raises(OutputError, match=r"results\.txt is a file, so no folder can be made under it"):
+        run_predict(raw_frames, out=target / "sub")
+    assert target.read_text() == "kept\n"
+
+
+@pytest.mark.parametrize("case", ["no options", "out is a file"])
+def test_the_command_line_refuses_in_one_line_with_exit_status_2(
+    ckpt: Path, raw_frames: Path, tmp_path: Path, case: str
+) -> None:
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    target = tmp_path / "results.txt"
+    target.write_text("kept\n")
+    args = [] if case == "no options" else [f"ckpt_path={ckpt}", f"input={raw_frames}", f"out={target}"]
+    proc = _cli(args, cwd)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    if case == "no options":
+        assert lines[0] == (
+            "error: bev360.predict needs ckpt_path=..., input=..., out=...; missing: ckpt_path, input, out "
+            "(see python -m bev360.predict --help)"
+        )
+    else:
+        assert lines[0].startswith(f"error: out={target}: it is a file"), lines
+        assert target.read_text() == "kept\n"
+    assert not any(cwd.iterdir())
+
+
+def test_a_path_with_non_ascii_characters_and_a_comma_quoted_for_hydra_is_predicted(
+    ckpt: Path, raw_frames: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "frames ü"
+    folder.mkdir()
+    frame = folder / "frame ü,1.png"
+    shutil.copy(raw_frames / f"{layout.stem(0)}.png", frame)
+    out = tmp_path / "out ü,1"
+    quoted = [f"ckpt_path={ckpt}", f'input="{frame}"', f"out='{out}'"]
+    assert command_line_problems(["predict", *quoted]) == []
+    missing = command_line_problems(
+        ["predict", f"ckpt_path={ckpt}", f'input="{folder}/missing ü,2.png"', "out=o"]
+    )
+    assert missing == [
+        f"input={folder}/missing ü,2.png: no such file or folder (expected an image, folder or video)"
+    ]
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    proc = _cli([*quoted, "progress=false", "png=false"], cwd)
+    assert proc.returncode == 0, proc.stderr
+    with np.load(out / "frame ü,1.npz") as data:
+        assert str(data["source"]) == str(frame)
+    assert json.loads((out / SUMMARY_FILE).read_text())["written"] == 1

@@ -50,7 +50,15 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from omegaconf import DictConfig, OmegaConf
 
 from bev360.config import check_config
-from bev360.data.frames import INPUT_FORMATS, EmptyInputError, FrameSource, PredictDataModule, open_source
+from bev360.data.frames import (
+    INPUT_FORMATS,
+    MAX_FRAME_PIXELS,
+    EmptyInputError,
+    FrameSource,
+    PredictDataModule,
+    open_source,
+)
+from bev360.errors import UserError
 from bev360.geometry import BEVGrid
 from bev360.models.net import BEVNet
 from bev360.runs import CONFIG_DIR, RankedLogger, null_group_overrides, task_wrapper, user_errors
@@ -68,6 +76,27 @@ _PARTIAL = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.partial(?P<suffix>\.[A-Za
 
 
 # ---------------------------------------------------------------------------------------------- files
+class OutputError(UserError, ValueError):
+    """``out`` cannot be the output folder (a file, under a file, or not writable); nothing was written."""
+
+
+def out_problems(out: str) -> list[str]:
+    """What keeps ``out`` from being the output folder, as ``out=...`` lines naming the fix; [] when it can be."""
+    path = Path(out).expanduser()
+    if path.exists() and not path.is_dir():
+        return [
+            f"out={out}: it is a file, and predict writes a folder (<stem>.npz, <stem>.png, summary.json); "
+            "pass a new or existing folder"
+        ]
+    # The folder the first new folder is made in (or out itself, when it exists).
+    folder = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    if not folder.is_dir():
+        return [f"out={out}: {folder} is a file, so no folder can be made under it; pass another out folder"]
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return [f"out={out}: {folder} is not writable for this user; pass an out folder you can write into"]
+    return []
+
+
 def partial_path(path: Path) -> Path:
     """The temporary name ``path`` is written under before ``os.replace`` moves it into place."""
     return path.with_name(f".{path.name}.{os.getpid()}.partial{path.suffix}")
@@ -373,6 +402,9 @@ def check_options(cfg: DictConfig) -> None:
     fps = OmegaConf.select(cfg, "video.fps")
     if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0):
         problems.append(f"video.fps={fps}: expected a frame rate > 0, or null for the input's")
+    max_pixels = cfg.get("max_pixels", MAX_FRAME_PIXELS)
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, int) or max_pixels < 1:
+        problems.append(f"max_pixels={max_pixels}: expected an integer >= 1 (pixels per frame)")
     if problems:
         raise ValueError("bev360.predict options:\n" + "\n".join(f"  {p}" for p in problems))
 
@@ -407,8 +439,10 @@ def predict(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     check_options(cfg)
     source = open_source(cfg.input)
     fps = video_fps(cfg, source)
-    model = load_model(cfg.ckpt_path)
     out = Path(cfg.out).expanduser()
+    if problems := out_problems(str(cfg.out)):
+        raise OutputError(problems[0])
+    model = load_model(cfg.ckpt_path)
     out.mkdir(parents=True, exist_ok=True)
     for stale in remove_stale_partials(out):
         log.info(f"removed {stale}, left by an interrupted job")
@@ -434,6 +468,7 @@ def predict(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         limit=cfg.get("limit"),
         is_done=writer.is_done,
         pin_memory=str(cfg.device) != "cpu" and torch.cuda.is_available(),
+        max_pixels=int(cfg.get("max_pixels", MAX_FRAME_PIXELS)),
     )
     writer.already_done.extend(p.stem for p in datamodule.already_done)
     predictor = BEVPredictor(model.net)
@@ -517,17 +552,46 @@ def print_predict_summary(summary: Mapping[str, Any]) -> None:
 REQUIRED = ("ckpt_path", "input", "out")
 
 
-def missing_paths(argv: Sequence[str]) -> list[str]:
-    """What is wrong with the ``ckpt_path`` / ``input`` paths ``argv`` names, checked before Hydra creates ``out``:
-    a missing one would otherwise leave an ``out`` folder holding only the log of the failure."""
-    problems = []
+def override_values(argv: Sequence[str]) -> dict[str, str]:
+    """The plain ``key=value`` overrides of ``argv`` (program name first) as Hydra reads them: quotes and escapes
+    removed (``'input="frame ü,1.png"'`` is the file ``frame ü,1.png``). Sweeps, deletions, interpolations and
+    overrides Hydra cannot parse are left out (Hydra reports the last itself)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    values = {}
     for arg in argv[1:]:
-        key, sep, value = arg.partition("=")
-        if sep and key in ("ckpt_path", "input") and value and "${" not in value and not Path(value).exists():
-            what = (
-                "checkpoint (.ckpt) or pretrained folder" if key == "ckpt_path" else "image, folder or video"
-            )
-            problems.append(f"{key}={value}: no such file or folder (expected a {what})")
+        if arg.startswith("-") or "=" not in arg:
+            continue
+        try:
+            (override,) = parser.parse_overrides([arg])
+        except HydraException:
+            continue
+        value = override.value()
+        plain = isinstance(value, str | int | float) and not isinstance(value, bool)
+        if override.is_sweep_override() or not plain:
+            continue
+        if "${" not in str(value):
+            values[override.key_or_group] = str(value)
+    return values
+
+
+def missing_paths(argv: Sequence[str]) -> list[str]:
+    """What is wrong with the ``ckpt_path`` / ``input`` / ``out`` paths ``argv`` names, checked before Hydra creates
+    ``out``: a missing input would otherwise leave an ``out`` folder holding only the log of the failure, and an
+    ``out`` that is a file would end in Hydra's traceback."""
+    problems = []
+    values = override_values(argv)
+    for key in ("ckpt_path", "input"):
+        value = values.get(key)
+        if value and not Path(value).expanduser().exists():
+            what = "an image, folder or video"
+            if key == "ckpt_path":
+                what = "a checkpoint (.ckpt) or pretrained folder"
+            problems.append(f"{key}={value}: no such file or folder (expected {what})")
+    if values.get("out"):
+        problems += out_problems(values["out"])
     return problems
 
 
@@ -541,21 +605,27 @@ def missing_options(argv: Sequence[str]) -> list[str]:
     return [key for key in REQUIRED if key not in given]
 
 
+def command_line_problems(argv: Sequence[str]) -> list[str]:
+    """What the command line gets wrong before Hydra runs (and creates ``out``): required options it leaves out,
+    paths that are not there, an ``out`` that cannot be a folder. One line each; [] when it may run."""
+    if missing := missing_options(argv):
+        return [
+            f"bev360.predict needs {', '.join(f'{k}=...' for k in REQUIRED)}; missing: {', '.join(missing)} "
+            "(see python -m bev360.predict --help)"
+        ]
+    return missing_paths(argv)
+
+
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="predict")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point: bad input (a crafted checkpoint, an unreadable input, ...) is one line and exit status 2."""
-    with user_errors():
+    with user_errors((OutputError,)):
         predict(cfg)
 
 
 if __name__ == "__main__":
     sys.argv = null_group_overrides(sys.argv)
-    if missing := missing_options(sys.argv):
-        sys.exit(
-            f"bev360.predict needs {' '.join(f'{k}=...' for k in REQUIRED)}; missing: {', '.join(missing)}. "
-            "See python -m bev360.predict --help"
-        )
-    if problems := missing_paths(sys.argv):
+    if problems := command_line_problems(sys.argv):
         print("\n".join(f"error: {p}" for p in problems), file=sys.stderr)
         sys.exit(2)
     main()

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -59,3 +61,88 @@ def test_rejects_non_2_to_1_frames():
         raw_to_upright(torch.zeros(3, 4, 4))
     with pytest.raises(TypeError):
         raw_to_upright([[0, 0]])
+
+
+# ---------------------------------------------------------------------------------------------- pixel limits
+def _count_decodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Make every ``cv2.imdecode`` call append the size of its buffer to the returned list (and still decode)."""
+    import cv2
+
+    calls: list[int] = []
+    decode = cv2.imdecode
+
+    def counted(buf, flags):
+        calls.append(len(buf))
+        return decode(buf, flags)
+
+    monkeypatch.setattr(cv2, "imdecode", counted)
+    return calls
+
+
+@pytest.mark.parametrize("ext", [".png", ".jpg", ".webp", ".bmp", ".tiff", ".ppm", ".hdr"])
+def test_the_header_gives_the_frame_size_without_decoding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, ext: str
+) -> None:
+    import cv2
+
+    from bev360.data.layout import image_header_size
+
+    path = tmp_path / f"frame{ext}"
+    assert cv2.imwrite(str(path), np.zeros((24, 48, 3), np.uint8))
+    calls = _count_decodes(monkeypatch)
+    assert image_header_size(path) == (48, 24)
+    assert not calls
+    (tmp_path / "junk.png").write_bytes(b"not an image at all")
+    assert image_header_size(tmp_path / "junk.png") is None
+
+
+def test_a_stored_frame_declaring_too_many_pixels_is_refused_before_decoding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bev360.data import layout
+    from bev360.errors import UserError
+    from helpers.images import declared_png
+
+    path = declared_png(tmp_path / "0000000000.png", 20000, 10000)  # 2:1, as a real frame
+    assert path.stat().st_size < 1024
+    calls = _count_decodes(monkeypatch)
+    with pytest.raises(
+        layout.DatasetFormatError, match=r"0000000000\.png.*20000 × 10000.*MAX_IMAGE_PIXELS"
+    ) as err:
+        layout.read_image(path)
+    assert isinstance(err.value, UserError) and "\n" not in str(err.value)
+    assert not calls
+
+
+def test_a_predict_frame_over_max_pixels_is_refused_naming_the_file_its_size_and_the_option(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bev360.data.frames import MAX_FRAME_PIXELS, FrameTooLargeError, check_frame_pixels
+    from bev360.errors import UserError
+    from helpers.images import declared_png
+
+    big = declared_png(tmp_path / "pano.png", 20000, 10000)
+    calls = _count_decodes(monkeypatch)
+    with pytest.raises(FrameTooLargeError, match=rf"pano\.png.*20000 × 10000.*max_pixels={MAX_FRAME_PIXELS}"):
+        check_frame_pixels(big)
+    assert not calls
+    with pytest.raises(UserError, match=r"max_pixels=199999999"):
+        check_frame_pixels(big, max_pixels=199_999_999)
+    check_frame_pixels(big, max_pixels=200_000_000)  # the option raises the limit
+
+
+def test_a_frame_whose_header_cannot_be_read_is_checked_once_decoded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cv2
+
+    from bev360.data import frames
+
+    path = tmp_path / "frame.png"
+    assert cv2.imwrite(str(path), np.zeros((16, 32, 3), np.uint8))
+    monkeypatch.setattr(frames, "image_header_size", lambda _path: None)  # a format no header reader knows
+    frames.check_frame_pixels(path, max_pixels=100)  # nothing to judge before decoding
+    item = frames.PredictFrames([path], image_size=(16, 32), max_pixels=100)[0]
+    assert "image" not in item
+    assert "32 × 16" in item["error"] and "max_pixels=100" in item["error"]
+    assert "image" in frames.PredictFrames([path], image_size=(16, 32), max_pixels=512)[0]

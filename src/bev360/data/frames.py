@@ -31,6 +31,12 @@ Both layouts are 2:1, and any 2:1 resolution is accepted. A frame of another sha
 error (``EmptyInputError``, a missing path ``FileNotFoundError``), each naming the path. An image file OpenCV
 cannot decode is not an error: its item carries the reason instead of an image, ``collate_frames`` moves it to
 the batch's ``skipped`` list, and the prediction writer warns about it and counts it.
+
+A frame may hold at most ``max_pixels`` pixels (``MAX_FRAME_PIXELS`` by default; predict's ``max_pixels=``). Image
+files are checked from their headers (``bev360.data.layout.image_header_size``) before anything is decoded, and
+a larger one is an error (``FrameTooLargeError``) naming the file, its size and the option: a small PNG can
+declare 20000 × 10000 pixels, 600 MB once decoded. An image whose header cannot be read is checked once decoded
+(it is then skipped like an undecodable file), a video on its first frame.
 """
 
 from __future__ import annotations
@@ -49,6 +55,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from bev360.data.images import raw_to_upright
+from bev360.data.layout import image_header_size
+from bev360.errors import UserError
 from bev360.geometry.camera import DualFisheyeCamera
 from bev360.geometry.equirect import equirect_to_upright
 
@@ -59,6 +67,9 @@ __all__ = [
     "InputError",
     "EmptyInputError",
     "FrameShapeError",
+    "FrameTooLargeError",
+    "MAX_FRAME_PIXELS",
+    "check_frame_pixels",
     "FrameSource",
     "open_source",
     "check_frame_shape",
@@ -103,6 +114,9 @@ INPUT_FORMATS = ("dual_fisheye", "equirect")
 DISPLAY_WIDTH = 1024
 #: Digits of the frame number in a video frame's stem.
 VIDEO_FRAME_DIGITS = 6
+#: Most pixels an input frame may hold by default: 64 Mpx, an 8192 × 4096 panorama twice over (about 200 MB
+#: decoded, and as much again for the RGB copy); a Dur360BEV frame is 0.8 Mpx.
+MAX_FRAME_PIXELS = 1 << 26
 
 _LAYOUTS = (
     "dual_fisheye: the raw camera frame, two square lens images side by side, twice as wide as tall (e.g. "
@@ -122,6 +136,29 @@ class EmptyInputError(InputError):
 
 class FrameShapeError(InputError):
     """A frame is not 2:1, the shape of both input layouts."""
+
+
+class FrameTooLargeError(InputError, UserError):
+    """A frame holds (or its header declares) more pixels than ``max_pixels``; nothing was decoded."""
+
+
+def _too_large(name: str, size: tuple[int, int], max_pixels: int, what: str = "is") -> str:
+    w, h = size
+    return (
+        f"{name}: the frame {what} {w} × {h} pixels (W × H, {w * h} pixels), over max_pixels={max_pixels}; "
+        f"shrink it, or raise the limit with max_pixels={w * h} if the memory is there"
+    )
+
+
+def check_frame_pixels(path: str | Path, max_pixels: int = MAX_FRAME_PIXELS) -> None:
+    """Refuse an image file whose header declares more than ``max_pixels`` pixels, before it is decoded.
+
+    Raises ``FrameTooLargeError`` naming the file, its size and the option; a header that cannot be read passes
+    (the frame is checked again once decoded).
+    """
+    size = image_header_size(path)
+    if size is not None and size[0] * size[1] > max_pixels:
+        raise FrameTooLargeError(_too_large(str(path), size, max_pixels, what="declares"))
 
 
 @dataclass(frozen=True)
@@ -290,15 +327,19 @@ def video_stem(path: Path, frame: int) -> str:
     return f"{path.stem}_{frame:0{VIDEO_FRAME_DIGITS}d}"
 
 
-def _read_image(path: Path) -> np.ndarray | None:
-    """RGB uint8 (h, w, 3) of an image file, or None when OpenCV cannot decode it (or it is empty)."""
+def _read_image(path: Path, max_pixels: int = MAX_FRAME_PIXELS) -> np.ndarray | str:
+    """RGB uint8 (h, w, 3) of an image file, or the reason it is skipped: OpenCV cannot decode it (or it is
+    empty), or it holds more than ``max_pixels`` pixels (a header ``check_frame_pixels`` could not read)."""
     try:
         buf = np.fromfile(path, dtype=np.uint8)
     except OSError:
-        return None
+        return "OpenCV cannot decode it"
     bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if bgr is None:
-        return None
+        return "OpenCV cannot decode it"
+    h, w = bgr.shape[:2]
+    if h * w > max_pixels:
+        return _too_large("the file", (w, h), max_pixels)
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
@@ -342,8 +383,9 @@ class PredictFrames(Dataset):
     Items: ``image`` float32 (3, H, W) in [0, 1] (``to_network_input``), ``stem`` (the file's stem), ``source``
     (the file path), ``index`` (position in ``files``), ``display`` (RGB uint8 frame for the pictures, at most
     ``DISPLAY_WIDTH`` wide; None unless ``display``), ``done`` (False). An item of a file OpenCV cannot decode
-    holds ``stem``, ``source``, ``index`` and ``error`` (the reason) instead. A frame that is not 2:1 raises
-    ``FrameShapeError``.
+    holds ``stem``, ``source``, ``index`` and ``error`` (the reason) instead, as does one of more than
+    ``max_pixels`` pixels that ``check_frame_pixels`` could not catch from its header. A frame that is not 2:1
+    raises ``FrameShapeError``.
     """
 
     def __init__(
@@ -353,18 +395,20 @@ class PredictFrames(Dataset):
         image_size: Sequence[int] = (640, 1280),
         camera: DualFisheyeCamera | None = None,
         display: bool = True,
+        max_pixels: int = MAX_FRAME_PIXELS,
     ) -> None:
         self.files = tuple(Path(f) for f in files)
         self.maker = _FrameMaker(input_format, image_size, camera, display)
+        self.max_pixels = _positive("max_pixels", max_pixels)
 
     def __len__(self) -> int:
         return len(self.files)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         path = self.files[i]
-        rgb = _read_image(path)
-        if rgb is None:
-            return {"stem": path.stem, "source": str(path), "index": i, "error": "OpenCV cannot decode it"}
+        rgb = _read_image(path, self.max_pixels)
+        if isinstance(rgb, str):
+            return {"stem": path.stem, "source": str(path), "index": i, "error": rgb}
         return self.maker.item(rgb, path.stem, str(path), i)
 
 
@@ -470,6 +514,8 @@ class PredictDataModule(L.LightningDataModule):
         is_done: ``is_done(stem)`` is True for a frame whose outputs exist (resume): such images are left out,
             such video frames are decoded for the video but not run through the network.
         pin_memory: pinned host memory for the batches (faster copies to a GPU).
+        max_pixels: most pixels a frame may hold; each image to predict is checked from its header here, before
+            anything is decoded (``check_frame_pixels``), a video on its first frame.
 
     After construction ``source`` is the ``FrameSource``, ``files`` the images to predict, ``already_done`` the
     images left out by ``is_done``.
@@ -488,6 +534,7 @@ class PredictDataModule(L.LightningDataModule):
         limit: int | None = None,
         is_done: Callable[[str], bool] | None = None,
         pin_memory: bool = False,
+        max_pixels: int = MAX_FRAME_PIXELS,
     ) -> None:
         super().__init__()
         if input_format not in INPUT_FORMATS:
@@ -505,10 +552,14 @@ class PredictDataModule(L.LightningDataModule):
         self.limit = None if limit is None else _positive("limit", limit)
         self.is_done = is_done
         self.pin_memory = bool(pin_memory)
+        self.max_pixels = _positive("max_pixels", max_pixels)
         self.already_done: tuple[Path, ...] = ()
         self.files: tuple[Path, ...] = ()
         if self.source.is_video:
             if self.source.frame_size is not None:  # refuse a wrong layout before any model runs
+                w, h = self.source.frame_size
+                if w * h > self.max_pixels:
+                    raise FrameTooLargeError(_too_large(str(self.source.path), (w, h), self.max_pixels))
                 check_frame_shape(self.source.frame_size[::-1], str(self.source.path), input_format)
             if num_workers > 1:
                 log.info(
@@ -520,6 +571,8 @@ class PredictDataModule(L.LightningDataModule):
             done = tuple(p for p in chosen if is_done is not None and is_done(p.stem))
             self.already_done = done
             self.files = tuple(p for p in chosen if p not in set(done))
+            for path in self.files:  # headers only: a frame too large is refused before anything is decoded
+                check_frame_pixels(path, self.max_pixels)
 
     def predict_dataset(self) -> PredictFrames | PredictVideoFrames:
         """The dataset the predict loader reads."""
@@ -535,7 +588,9 @@ class PredictDataModule(L.LightningDataModule):
                 self.is_done,
                 self.source.frame_count,
             )
-        return PredictFrames(self.files, self.input_format, self.image_size, self.camera, self.display)
+        return PredictFrames(
+            self.files, self.input_format, self.image_size, self.camera, self.display, self.max_pixels
+        )
 
     def predict_dataloader(self) -> DataLoader:
         """Batches of ``collate_frames`` in input order."""

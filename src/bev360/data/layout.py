@@ -20,6 +20,9 @@ import json
 import math
 import os
 import pickle
+import re
+import threading
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -52,6 +55,8 @@ __all__ = [
     "stem",
     "version_prefix",
     "split_filename",
+    "MAX_IMAGE_PIXELS",
+    "image_header_size",
     "read_image",
     "write_image",
     "read_labels",
@@ -226,6 +231,57 @@ def _ensure_parent(path: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- images
+#: Most pixels a stored frame may declare (``read_image``): 64 Mpx, 82 Dur360BEV frames' worth. A larger one is
+#: refused from its header, before decoding (a small PNG can declare 20000 × 10000 pixels, 600 MB decoded).
+MAX_IMAGE_PIXELS = 1 << 26
+
+_PIL_LIMIT_LOCK = threading.Lock()
+
+
+def image_header_size(path: str | Path) -> tuple[int, int] | None:
+    """(W, H) an image file declares in its header, read without decoding (Pillow reads the header only); None
+    when Pillow does not know the format or cannot read the header (the decoder then has the last word)."""
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return int(im.size[0]), int(im.size[1])
+    except Image.DecompressionBombError:
+        # Pillow refuses to report the size past its own bomb limit; the caller's limit decides, so read it
+        # once more without Pillow's (the header only: nothing is decoded).
+        with _PIL_LIMIT_LOCK:
+            limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+            try:
+                with Image.open(path) as im:
+                    return int(im.size[0]), int(im.size[1])
+            except Exception:
+                return None
+            finally:
+                Image.MAX_IMAGE_PIXELS = limit
+    except Exception:  # unknown format, corrupt header: Pillow raises many kinds
+        return _radiance_size(path)
+
+
+#: The resolution line of a Radiance (.hdr, .pic) header, after its blank line: ``-Y <H> +X <W>`` and kin.
+_RADIANCE_SIZE = re.compile(rb"\n\n\s*([-+])([XY])\s+(\d+)\s+([-+])([XY])\s+(\d+)\s*\n")
+
+
+def _radiance_size(path: str | Path) -> tuple[int, int] | None:
+    """(W, H) of a Radiance picture (the one format OpenCV decodes whose header Pillow does not read)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8192)
+    except OSError:
+        return None
+    match = _RADIANCE_SIZE.search(head) if head.startswith(b"#?") else None
+    if match is None:
+        return None
+    sizes = {match[2]: int(match[3]), match[5]: int(match[6])}
+    return (sizes[b"X"], sizes[b"Y"]) if set(sizes) == {b"X", b"Y"} else None
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Raw dual-fisheye frame as stored, RGB uint8 (H, 2H, 3) — (640, 1280, 3) for the real data.
 
@@ -235,6 +291,14 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetFormatError(path, "image file is missing")
+    declared = image_header_size(path)
+    if declared is not None and declared[0] * declared[1] > MAX_IMAGE_PIXELS:
+        # Refused from the header: decoding first would already have spent the memory.
+        raise DatasetFormatError(
+            path,
+            f"the image declares {declared[0]} × {declared[1]} pixels (W × H), over the limit of "
+            f"{MAX_IMAGE_PIXELS} (MAX_IMAGE_PIXELS); a Dur360BEV frame is 1280 × 640: re-download or regenerate it",
+        )
     buf = np.fromfile(path, dtype=np.uint8)
     bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if bgr is None:
