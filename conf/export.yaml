@@ -27,7 +27,7 @@ export:
 
 hub:
   # format=hf only: also push the folder to this Hugging Face Hub repository (user/name; created if missing).
-  # The token comes from the environment (HF_TOKEN) or `huggingface-cli login`, never from here.
+  # The token comes from the environment (HF_TOKEN) or `hf auth login`, never from here.
   repo_id: null
   # a new repository is private (null: the Hub's default)
   private: null

@@ -378,6 +378,6 @@ def test_hf_push_without_a_token_is_refused_before_writing(
     monkeypatch.setattr(huggingface_hub, "get_token", lambda: None)
     monkeypatch.delenv("HF_TOKEN", raising=False)
     out = tmp_path / "pushed"
-    with pytest.raises(ExportError, match="no Hugging Face token was found: export HF_TOKEN="):
+    with pytest.raises(ExportError, match=r"no Hugging Face token was found: .*HF_TOKEN.*`hf auth login`"):
         export_model(load_model(dense_ckpt), "hf", out, ExportOptions(repo_id="someone/bev360-tiny"))
     assert not out.exists() and FakeHfApi.calls == []

@@ -480,11 +480,11 @@ def export_model(
 def _hub_token() -> str:
     from huggingface_hub import get_token
 
-    token = get_token()  # HF_TOKEN in the environment, else the login file of `huggingface-cli login`
+    token = get_token()  # HF_TOKEN in the environment, else the login `hf auth login` stored
     if not token:
         raise ExportError(
             "hub.repo_id is set but no Hugging Face token was found: export HF_TOKEN=... (a write token) or run "
-            "`huggingface-cli login`; a token is never taken from the command line or the config"
+            "`hf auth login`; a token is never taken from the command line or the config"
         )
     return token
 

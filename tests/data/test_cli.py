@@ -92,13 +92,13 @@ def test_download_calls_download_then_verify(monkeypatch, small_set: Path, capsy
 
     calls = []
 
-    def fake_download(version, out, token=None):
-        calls.append((version, out, token))
+    def fake_download(version, out):
+        calls.append((version, out))
         return small_set
 
     monkeypatch.setattr(download_module, "download", fake_download)
-    assert main(["download", "--version", "initial", "--out", "somewhere", "--token", "T"]) == 0
-    assert calls == [("initial", "somewhere", "T")]
+    assert main(["download", "--version", "initial", "--out", "somewhere"]) == 0
+    assert calls == [("initial", "somewhere")]
     assert "OK" in capsys.readouterr().out
 
 

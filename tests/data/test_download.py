@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bev360.data import layout
-from bev360.data.download import check_parts_md5, join_parts, merge_datasets, safe_extract
+from bev360.data.download import check_parts_md5, download, join_parts, merge_datasets, safe_extract
 from bev360.data.errors import DatasetDownloadError, UnsafeArchiveError
 from helpers.data import write_dataset
 
@@ -154,3 +154,57 @@ def test_merge_refuses_initial_split_not_covering_all_frames(tmp_path):
     extended = write_dataset(tmp_path / "extended", n_frames=2, val=(0, 1), version="extended")
     with pytest.raises(DatasetDownloadError, match="5 initial frames"):
         merge_datasets(initial, extended, tmp_path / "complete")
+
+
+# ---------------------------------------------------------------------------------------------- the token policy
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--out", "somewhere", "--token", "hf_SECRET"],
+        ["initial", "--token=hf_SECRET", "--out", "somewhere"],
+        ["--tok", "hf_SECRET"],  # an abbreviation argparse expands to --token
+        ["--token"],
+    ],
+)
+def test_a_token_on_the_command_line_is_refused_in_one_line_before_anything_runs(monkeypatch, capsys, argv):
+    import bev360.data.download as download_module
+    from bev360.data.__main__ import main
+
+    calls = []
+    monkeypatch.setattr(download_module, "download", lambda *a, **k: calls.append((a, k)))
+    with pytest.raises(SystemExit, match="^2$"):
+        main(["download", *argv])
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: --token is refused")
+    assert "HF_TOKEN" in err and "`hf auth login`" in err and "hf_SECRET" not in err
+    assert calls == []
+
+
+def test_the_download_takes_the_token_huggingface_hub_finds_and_its_refusal_names_both_sources(
+    monkeypatch, tmp_path
+):
+    import huggingface_hub
+    from huggingface_hub.errors import GatedRepoError
+
+    seen = {}
+
+    def gated(repo_id, **kwargs):
+        seen.update(kwargs, repo_id=repo_id)
+        # the error without an HTTP response: only its type is used, and its constructor differs between releases
+        raise GatedRepoError.__new__(GatedRepoError, "403 gated")
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", gated)
+    with pytest.raises(
+        DatasetDownloadError, match=r"HF_TOKEN=\.\.\. in the environment or run `hf auth login`"
+    ):
+        download("initial", tmp_path)
+    assert seen["repo_id"] == "TomEeee/Dur360BEV"
+    assert "token" not in seen  # huggingface_hub's own lookup: HF_TOKEN, else the stored login
+
+
+def test_download_takes_no_token_argument(tmp_path):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'token'"):
+        download("initial", tmp_path, token="hf_SECRET")
+    # the options are keyword-only: a token where it used to go is refused, not taken for repo_id
+    with pytest.raises(TypeError, match="positional argument"):
+        download("initial", tmp_path, "hf_SECRET")

@@ -11,6 +11,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 
 from bev360.data import layout
 from bev360.data.errors import DatasetDownloadError, DatasetLayoutError
@@ -102,12 +103,29 @@ def _cmd_equirect(args: argparse.Namespace) -> int:
     return 0
 
 
+class _RefuseToken(argparse.Action):
+    """``download --token``: refused as soon as it is parsed, before anything runs (the token policy)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        from bev360.data.download import TOKEN_ON_COMMAND_LINE
+        from bev360.errors import USER_ERROR_EXIT
+
+        # The form of every refused input (one `error:` line, exit 2); the token itself is not echoed.
+        parser.exit(USER_ERROR_EXIT, f"error: {TOKEN_ON_COMMAND_LINE}\n")
+
+
 def _cmd_download(args: argparse.Namespace) -> int:
     from bev360.data.download import download
     from bev360.data.verify import verify
 
     version = args.version or args.version_pos or "initial"
-    root = download(version, args.out, token=args.token)
+    root = download(version, args.out)  # the token: HF_TOKEN or the stored `hf auth login`
     report = verify(root, version)
     print(report.format())
     return 0 if report.ok else 1
@@ -188,7 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_equirect)
 
-    p = sub.add_parser("download", help="download a release from Hugging Face, then verify it")
+    about = (
+        "download a release from Hugging Face, then verify it (the token: HF_TOKEN in the environment or "
+        "`hf auth login`, never the command line)"
+    )
+    p = sub.add_parser("download", help=about, description=about)
     p.add_argument(
         "version_pos", nargs="?", choices=layout.VERSIONS, metavar="VERSION", help="same as --version"
     )
@@ -196,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--version", choices=layout.VERSIONS, default=None, help="initial (default), extended or complete"
     )
     p.add_argument("--out", required=True, help="folder to download and extract into")
-    p.add_argument("--token", default=None, help="Hugging Face token (default: HF_TOKEN or the cached login)")
+    # Kept so that `--token` gets its own refusal rather than "unrecognized arguments"; not shown in --help.
+    p.add_argument("--token", nargs="?", action=_RefuseToken, help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_download)
     return parser
 

@@ -9,6 +9,9 @@ merge writes a literal ``\\n``; fixed here).
 Version → repository: ``initial`` → ``repo_id`` (default ``TomEeee/Dur360BEV``); ``extended`` →
 ``extended_repo_id`` (default ``EXTENDED_REPO_ID``, a guess **[unverified]**: pass the real id if it differs);
 ``complete`` → both, then ``merge_datasets``. Only ``download`` touches the network, and only when called.
+
+The token (the release is gated) is the one ``huggingface_hub`` finds itself: ``HF_TOKEN`` in the environment,
+else the login ``hf auth login`` stored. It is never taken from the command line (``TOKEN_POLICY``).
 """
 
 from __future__ import annotations
@@ -30,14 +33,22 @@ DEFAULT_REPO_ID = "TomEeee/Dur360BEV"
 #: Hugging Face id of Dur360BEV-Extended [unverified]; configurable through ``download(extended_repo_id=...)``.
 EXTENDED_REPO_ID = "TomEeee/Dur360BEV-Extended"
 PART_PATTERN = "Dur360BEV_dataset.tar*"
+#: Where the Hugging Face token comes from (the one token policy); every message about the token says this.
+TOKEN_POLICY = "set HF_TOKEN=... in the environment or run `hf auth login` once"
 _GATED_HELP = (
     "Dur360BEV is a gated Hugging Face dataset: open https://huggingface.co/datasets/{repo} , accept its terms, "
-    "then authenticate with `huggingface-cli login` or by setting HF_TOKEN (or pass token=...)."
+    "then " + TOKEN_POLICY + " (a token is never taken from the command line)."
+)
+#: The refusal of ``python -m bev360.data download --token ...`` (one line; the token itself is never echoed).
+TOKEN_ON_COMMAND_LINE = (
+    "--token is refused: a token on the command line stays in the shell history and shows in the process list; "
+    + TOKEN_POLICY
+    + ", then run the same command without --token"
 )
 
 
 # ---------------------------------------------------------------------------------------------- network
-def _snapshot(repo_id: str, dest: Path, token: str | None, revision: str | None) -> Path:
+def _snapshot(repo_id: str, dest: Path, revision: str | None) -> Path:
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import GatedRepoError, HfHubHTTPError, RepositoryNotFoundError
 
@@ -48,7 +59,6 @@ def _snapshot(repo_id: str, dest: Path, token: str | None, revision: str | None)
             repo_type="dataset",
             revision=revision,
             local_dir=dest,
-            token=token,
             allow_patterns=[PART_PATTERN, "*md5*"],
         )
     except (GatedRepoError, RepositoryNotFoundError) as err:
@@ -80,26 +90,35 @@ def _find_dataset_root(folder: Path) -> Path:
 def download(
     version: str,
     out: str | Path,
-    token: str | None = None,
+    *,
     repo_id: str = DEFAULT_REPO_ID,
     revision: str | None = None,
     extended_repo_id: str = EXTENDED_REPO_ID,
     keep_archives: bool = False,
 ) -> Path:
-    """Download, verify, join and extract one release into ``out``; returns the dataset root."""
+    """Download, verify, join and extract one release into ``out``; returns the dataset root.
+
+    The token is ``HF_TOKEN`` or the stored ``hf auth login`` (``TOKEN_POLICY``), never an argument; the options
+    are keyword-only, so a token passed where it used to go is refused, not taken for ``repo_id``.
+    """
     if version not in layout.VERSIONS:
         raise ValueError(f"unknown dataset version {version!r}; expected one of {layout.VERSIONS}")
     out = Path(out)
     if version == "complete":
-        initial = download(
-            "initial", out / "initial", token, repo_id, revision, extended_repo_id, keep_archives
-        )
-        extended = download(
-            "extended", out / "extended", token, repo_id, revision, extended_repo_id, keep_archives
+        initial, extended = (
+            download(
+                part,
+                out / part,
+                repo_id=repo_id,
+                revision=revision,
+                extended_repo_id=extended_repo_id,
+                keep_archives=keep_archives,
+            )
+            for part in ("initial", "extended")
         )
         return merge_datasets(initial, extended, out / "complete")
     repo = repo_id if version == "initial" else extended_repo_id
-    snapshot = _snapshot(repo, out / "archives", token, revision)
+    snapshot = _snapshot(repo, out / "archives", revision)
     parts = sorted(snapshot.glob(PART_PATTERN), key=_part_key)
     if not parts:
         raise DatasetDownloadError(f"{repo} has no {PART_PATTERN} files (looked in {snapshot})")

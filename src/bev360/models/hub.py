@@ -216,7 +216,7 @@ def save_pretrained(
     """Write ``model.safetensors``, ``config.json`` and ``README.md`` into ``save_directory``; optionally push it.
 
     ``push_to_hub`` uploads the folder to the Hub repository ``repo_id`` (created if missing) with ``token``, or
-    the token ``huggingface_hub`` finds itself (``HF_TOKEN`` in the environment, or a ``huggingface-cli login``).
+    the token ``huggingface_hub`` finds itself (``HF_TOKEN`` in the environment, or an ``hf auth login``).
     Files are written to temporary names and renamed, so a folder never holds a half-written file.
     """
     from safetensors.torch import save_file
