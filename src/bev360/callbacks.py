@@ -1,5 +1,5 @@
 """Lightning callbacks of a bev360 run: BEV pictures for the loggers, per-rank RNG state in checkpoints, mid-epoch
-resume points and atomic checkpoint writes; and the process-wide torch settings a run applies before fitting
+resume points, atomic checkpoint writes and a resumable stop on SIGINT / SIGTERM; and the process-wide torch settings a run applies before fitting
 (warn-only determinism, float32 matmul precision, per-rank random streams).
 """
 
@@ -8,10 +8,13 @@ from __future__ import annotations
 import math
 import os
 import random
+import shlex
+import signal
+import threading
 import time
 import uuid
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -288,6 +291,256 @@ class AtomicCheckpoints(L.Callback):
         """Swap Lightning's default ``TorchCheckpointIO`` for ``AtomicCheckpointIO``."""
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
             trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+
+
+#: The signals that stop a fit at the next step boundary, after a resumable checkpoint is saved.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def interrupt_exit_status(signum: int) -> int:
+    """The exit status of a run stopped by signal ``signum``: 128 + its number, as shells report it (130, 143)."""
+    return 128 + int(signum)
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """A fit stopped by SIGINT (Ctrl-C) or SIGTERM at a step boundary, after saving ``checkpoint`` (or nothing).
+
+    A ``KeyboardInterrupt`` for what catches one (an Optuna study marks the trial failed and stops); ``hint`` is the
+    one line ``python -m bev360.train`` prints, with the command that resumes the run, and ``exit_status`` its exit
+    status (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(
+        self,
+        signum: int,
+        step: int,
+        checkpoint: str | None,
+        training_done: bool = False,
+        overrides: Sequence[str] | None = None,
+    ) -> None:
+        super().__init__(f"{signal.Signals(signum).name} at step {step}")
+        self.signum = int(signum)
+        self.step = int(step)
+        self.checkpoint = checkpoint
+        self.training_done = training_done
+        #: The overrides the run was started with (set by ``bev360.train.train``; None: unknown).
+        self.overrides = None if overrides is None else list(overrides)
+
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal's number."""
+        return interrupt_exit_status(self.signum)
+
+    @property
+    def hint(self) -> str:
+        """One line: where the run stopped, what was saved and the command that continues it."""
+        name = signal.Signals(self.signum).name
+        if self.checkpoint is None:
+            again = self.command(resume=False)
+            return f"interrupted by {name} before the first training step; nothing saved, start again with: {again}"
+        if self.training_done:
+            return (
+                f"interrupted by {name} after the last training step ({self.step}, checkpoint: {self.checkpoint}), "
+                f"before the test; nothing to resume, evaluate it with: python -m bev360.eval "
+                f"ckpt_path={self.checkpoint}"
+            )
+        return (
+            f"interrupted by {name} at step {self.step} (checkpoint: {self.checkpoint}); resume with: "
+            f"{self.command(resume=True)}"
+        )
+
+    def command(self, resume: bool) -> str:
+        """``python -m bev360.train`` with the run's overrides, shell-quoted; ``resume``: ``ckpt_path=last`` instead
+        of any ``ckpt_path`` it had."""
+        if self.overrides is None:
+            args = ["<the same overrides>"]
+        else:
+            args = [
+                shlex.quote(a) for a in self.overrides if not (resume and _override_key(a) == "ckpt_path")
+            ]
+        return " ".join(["python -m bev360.train", *args, *(["ckpt_path=last"] if resume else [])])
+
+
+def _override_key(override: str) -> str:
+    """The key a command-line override sets (``+a.b=1`` → ``a.b``)."""
+    return override.partition("=")[0].lstrip("+~")
+
+
+class StopRequested(BaseException):
+    """Raised inside the fit to stop it; not a ``KeyboardInterrupt``, which Lightning turns into ``sys.exit(1)``.
+
+    ``interrupted`` is the :class:`TrainingInterrupted` the caller of ``Trainer.fit`` raises in its place.
+    """
+
+    def __init__(self, interrupted: TrainingInterrupted) -> None:
+        super().__init__(str(interrupted))
+        self.interrupted = interrupted
+
+
+class InterruptCheckpoint(L.Callback):
+    """On SIGINT (Ctrl-C) or SIGTERM, finish the current optimizer step, save a resumable checkpoint, stop the fit.
+
+    The signal only sets a flag; the fit stops at the next step boundary, where the state is whole: right after an
+    optimizer step (never inside a gradient-accumulation window, whose gradients a checkpoint does not hold), or,
+    on an epoch's last batch, after that epoch's validation. The checkpoint is the run's ``last.ckpt``, written by
+    its ``ModelCheckpoint`` (``save_last``) through the trainer's checkpoint IO (atomic with
+    :class:`AtomicCheckpoints`), else ``<default_root_dir>/checkpoints/last.ckpt``, so ``ckpt_path=last`` resumes
+    it exactly, as from a mid-epoch resume point. The fit then raises :class:`StopRequested`, whose
+    ``interrupted`` (a :class:`TrainingInterrupted`) the caller raises in its place.
+
+    A second Ctrl-C stops at once, without saving (Lightning's own interrupt: exit status 1). SIGINT is caught from
+    the start of the fit, SIGTERM from the sanity check (or training) on, in place of Lightning's handler, whose stop
+    would exit 0 and save nothing; after training the previous handlers are back. With several processes a signal on any rank stops all of them at the
+    same step. ``resumed_from`` names the checkpoint a fit resumed (path and global step), for the run record.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        #: The signal received and not acted on yet (None: none).
+        self.requested: int | None = None
+        #: ``{"checkpoint": path, "global_step": n}`` of the checkpoint this fit resumed, else None.
+        self.resumed_from: dict[str, Any] | None = None
+        self._previous: dict[int, Any] = {}
+
+    # --------------------------------------------------------------------------------------------- signals
+    def _install(self, *signums: int) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return  # Python delivers signals to the main thread only; a fit elsewhere keeps the defaults
+        for signum in signums:
+            if signum not in self._previous:
+                self._previous[signum] = signal.getsignal(signum)
+                signal.signal(signum, self._on_signal)
+
+    def _restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        self._previous = {}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self.requested is not None:
+            if signum == signal.SIGINT:  # asked twice: stop now, the previous resume point stays
+                self._restore()
+                raise KeyboardInterrupt
+            return
+        self.requested = signum
+        # os.write, not print: a handler may run in the middle of another print
+        os.write(
+            2,
+            f"\n{signal.Signals(signum).name}: stopping after the current step to save a checkpoint "
+            "(Ctrl-C again stops at once, without saving)\n".encode(),
+        )
+
+    def _stop_wanted(self, trainer: L.Trainer) -> bool:
+        wanted = self.requested is not None
+        # one decision for every rank, or they would disagree about a collective save
+        if trainer.world_size > 1:
+            wanted = bool(trainer.strategy.reduce_boolean_decision(wanted, all=False))
+        return wanted
+
+    # ----------------------------------------------------------------------------------------------- hooks
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Catch SIGINT from here on (the sanity check included)."""
+        self.requested = None
+        self._install(signal.SIGINT)
+
+    def on_sanity_check_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Catch SIGTERM too, in place of Lightning's handler (installed after ``on_fit_start``)."""
+        self._install(*STOP_SIGNALS)
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Catch SIGTERM too; stop (nothing to save) if a signal came before the first step."""
+        self._install(*STOP_SIGNALS)
+        if self._stop_wanted(trainer):
+            self._stop(trainer, save=trainer.global_step > 0)
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        """Stop after a whole optimizer step; on the epoch's last batch, wait for its validation."""
+        if not self._stop_wanted(trainer):
+            return
+        stepped = (batch_idx + 1) % trainer.accumulate_grad_batches == 0
+        last_batch = bool(getattr(trainer.fit_loop.epoch_loop.batch_progress, "is_last_batch", False))
+        if stepped and not last_batch:
+            self._stop(trainer, save=True)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Stop at the end of an epoch (its validation done), unless it is the last: then at the end of training."""
+        if self._stop_wanted(trainer) and not _last_epoch(trainer):
+            self._stop(trainer, save=True)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Give the signals back; a signal during the last epoch's end stops the run before its test."""
+        self._restore()
+        if self._stop_wanted(trainer):
+            self._stop(trainer, save=True, training_done=True)
+
+    def on_exception(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
+    ) -> None:
+        """Give the signals back."""
+        self._restore()
+
+    def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """Give the signals back."""
+        self._restore()
+
+    def on_load_checkpoint(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        """Remember which checkpoint a fit resumes (a test's checkpoint is not a resume)."""
+        if trainer.state.fn == "fit":
+            self.resumed_from = {
+                "checkpoint": str(trainer.ckpt_path) if trainer.ckpt_path is not None else None,
+                "global_step": int(checkpoint.get("global_step", 0)),
+            }
+
+    # ------------------------------------------------------------------------------------------------ stop
+    def _stop(self, trainer: L.Trainer, save: bool, training_done: bool = False) -> None:
+        signum = self.requested or signal.SIGTERM  # a rank told by another rank received nothing itself
+        self.requested = None
+        self._restore()
+        checkpoint = self._save(trainer) if save else None
+        raise StopRequested(
+            TrainingInterrupted(signum, trainer.global_step, checkpoint, training_done=training_done)
+        )
+
+    def _save(self, trainer: L.Trainer) -> str:
+        """Write the resume point: the ModelCheckpoint's ``last.ckpt`` if it keeps one, else our own."""
+        for callback in trainer.checkpoint_callbacks:
+            if isinstance(callback, ModelCheckpoint) and callback.save_last and callback.dirpath is not None:
+                callback._save_last_checkpoint(trainer, callback._monitor_candidates(trainer))
+                return str(callback.last_model_path)
+        path = Path(trainer.default_root_dir) / "checkpoints" / f"{ModelCheckpoint.CHECKPOINT_NAME_LAST}.ckpt"
+        trainer.save_checkpoint(path)
+        return str(path)
+
+
+def _last_epoch(trainer: L.Trainer) -> bool:
+    """Whether the epoch ending now is the fit's last (max_epochs or max_steps reached)."""
+    max_epochs = trainer.max_epochs
+    max_steps = trainer.max_steps
+    if max_steps is not None and max_steps >= 0 and trainer.global_step >= max_steps:
+        return True
+    return max_epochs is not None and max_epochs >= 0 and trainer.current_epoch + 1 >= max_epochs
+
+
+def training_progress(checkpoint: Mapping[str, Any]) -> tuple[int, int]:
+    """(whole epochs, optimizer steps) a Lightning training checkpoint has done.
+
+    An epoch counts once all its batches are done (``is_last_batch``), also when the checkpoint was written at its
+    end before the loop marked it completed (at validation end or ``on_train_epoch_end``).
+    """
+    step = int(checkpoint.get("global_step", 0) or 0)
+    loops = checkpoint.get("loops")
+    fit = loops.get("fit_loop") if isinstance(loops, Mapping) else None
+    if not isinstance(fit, Mapping):
+        return int(checkpoint.get("epoch", 0) or 0), step
+    current = (fit.get("epoch_progress") or {}).get("current") or {}
+    completed = int(current.get("completed", checkpoint.get("epoch", 0)) or 0)
+    ready = int(current.get("ready", completed) or 0)
+    last_batch = bool((fit.get("epoch_loop.batch_progress") or {}).get("is_last_batch", False))
+    return completed + (1 if last_batch and ready > completed else 0), step
 
 
 def _distributed() -> bool:
