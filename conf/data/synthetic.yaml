@@ -51,6 +51,10 @@ drop_last: false
 # read each frame's LiDAR sweep (items get `points`): true, false, or train (the training split only, for
 # distillation); only models that use them need it (docs/distillation.md)
 load_lidar: false
+# the one folder the synthetic set is generated into on first use: the default root. Any other data.root must
+# already hold a data set (make one with `python -m bev360.data synth --out DIR`), so a mistyped root is an error,
+# not half a gigabyte of frames written into it
+generate_into: ${paths.data_dir}/synthetic
 # kwargs of bev360.data.synthetic.generate: the default set (synthetic.DEFAULT_FRAMES frames, seed 0)
 synthetic:
   frames: 480

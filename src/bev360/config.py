@@ -13,6 +13,7 @@ and the ``${bev360.fast_precision:}`` resolver that picks bf16-mixed only where 
 
 from __future__ import annotations
 
+import difflib
 import inspect
 import json
 import os
@@ -26,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
+
+from bev360.errors import UserError
 
 
 def _shipped_dir(name: str) -> Path:
@@ -229,7 +232,7 @@ OmegaConf.register_new_resolver("bev360.fast_precision", fast_precision, use_cac
 
 
 # ---------------------------------------------------------------------------------------------- config checks
-class ConfigTypeError(TypeError):
+class ConfigTypeError(UserError, TypeError):
     """Config values that do not fit the types their target declares; nothing was built."""
 
 
@@ -287,7 +290,10 @@ def _node_problems(path: str, node: Mapping[str, Any], target: Any) -> list[str]
         param = params.get(str(key))
         if param is None or param.kind is inspect.Parameter.POSITIONAL_ONLY:
             if not takes_any:
-                problems.append(f"{full}: not a parameter of {node['_target_']}")
+                names = [n for n, p in params.items() if p.kind is not inspect.Parameter.POSITIONAL_ONLY]
+                close = difflib.get_close_matches(str(key), names, n=1, cutoff=0.6)
+                hint = f"; did you mean {path + '.' if path else ''}{close[0]}?" if close else ""
+                problems.append(f"{full}: not a parameter of {node['_target_']}{hint}")
             continue
         if _holds_target(value) or _is_interpolation(value):
             continue

@@ -17,6 +17,7 @@ then be chosen on the figure finally reported. ``val_source`` says where validat
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 from collections.abc import Iterator, Mapping, Sequence, Sized
@@ -42,6 +43,73 @@ def _is_dataset(root: Path, version: str) -> bool:
     tree = layout.Layout(root)
     folder = tree.data_dir("image")
     return folder.is_dir() and tree.split_path(version).is_file() and any(folder.glob("*.png"))
+
+
+def _same_folder(a: str | Path, b: str | Path) -> bool:
+    return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
+
+
+def _holds_frames(tree: layout.Layout) -> bool:
+    """True when ``tree`` has frames in the Dur360BEV layout (image/data/*.png)."""
+    folder = tree.data_dir("image")
+    return folder.is_dir() and any(folder.glob("*.png"))
+
+
+def _finished_tree(tree: layout.Layout) -> bool:
+    """True when ``tree`` has frames and image/timestamps.txt: a released tree, or a finished generation (the
+    synthetic writer writes the timestamp files after the last frame, so an interrupted one has none)."""
+    return _holds_frames(tree) and tree.timestamps_path("image").is_file()
+
+
+def check_root(
+    root: str | Path,
+    version: str = "initial",
+    synthetic: Mapping[str, Any] | None = None,
+    generate_into: str | Path | None = None,
+) -> None:
+    """Refuse a data root the run cannot use, naming what is missing and the way out; nothing is written.
+
+    The synthetic set is generated on first use only into ``generate_into`` (the default root,
+    ``data/synthetic``): any other root must already hold a data set, so a typo in ``data.root`` never fills a
+    user's folder with half a gigabyte of frames. A root with frames in the real layout but no split file is told
+    the missing file, and, when the synthetic generator was asked for, that ``data=dur360bev`` reads such a root.
+    A root that holds a data set is checked in full when the data is set up.
+    """
+    tree = layout.Layout(Path(root))
+    if _is_dataset(tree.root, version):
+        return
+    may_generate = synthetic is not None and generate_into is not None and _same_folder(root, generate_into)
+    if may_generate:
+        ours = [tree.modality_dir(m) for m in layout.MODALITIES] + [tree.metadata_dir()]
+        empty = not tree.root.exists() or not any(tree.root.iterdir())
+        if empty or (any(p.is_dir() for p in ours) and not _finished_tree(tree)):
+            return  # first use, or an interrupted generation that generate() resumes
+        if not _holds_frames(tree):
+            raise layout.DatasetLayoutError(
+                f"{tree.root} is not empty but holds no {version!r} data set, so the synthetic set is not generated "
+                "into it; point data.root at an empty or new folder (or at a data set)",
+                tree.root,
+                hint=False,
+            )
+    split = tree.split_path(version)
+    if _holds_frames(tree):
+        reader = " (data=synthetic only generates; data=dur360bev reads a real root)" if synthetic else ""
+        raise layout.DatasetLayoutError(
+            f"{tree.root} holds frames in image/data but no split file {split}{reader}; the real release ships "
+            f"it in metadata/ (`python -m bev360.data download --out {tree.root}` fetches it)",
+            tree.root,
+            hint=False,
+        )
+    what = "does not exist" if not tree.root.exists() else "holds no data set"
+    ways = (
+        f"make a synthetic set there with `python -m bev360.data synth --out {tree.root} --frames 48`, or download "
+        f"the real one with `python -m bev360.data download --out {tree.root}` and read it with data=dur360bev"
+    )
+    if synthetic is not None:
+        ways += " (without data.root the default synthetic set is generated on first use)"
+    raise layout.DatasetLayoutError(
+        f"data.root={tree.root} {what} (no {split.relative_to(tree.root)}); {ways}", tree.root, hint=False
+    )
 
 
 #: Key of the train loader's position in the data module's checkpoint state.
@@ -169,6 +237,7 @@ class Dur360BEVDataModule(L.LightningDataModule):
         val_fraction: float = 0.1,
         val_blocks: int = 4,
         val_guard: int = 15,
+        generate_into: str | Path | None = None,
     ) -> None:
         super().__init__()
         if batch_size <= 0:
@@ -207,6 +276,8 @@ class Dur360BEVDataModule(L.LightningDataModule):
         self.shuffle_train = bool(shuffle_train)
         self.drop_last = bool(drop_last)
         self.synthetic = None if synthetic is None else dict(synthetic)
+        #: The one folder the synthetic set may be generated into on first use (the default root); None: anywhere.
+        self.generate_into = None if generate_into is None else Path(generate_into)
         self.val_source = str(val_source)
         self.val_fraction = float(val_fraction)
         self.val_blocks = int(val_blocks)
@@ -242,15 +313,13 @@ class Dur360BEVDataModule(L.LightningDataModule):
             _is_dataset(self.root, self.version) and not synthetic_lidar_missing(self.root, self.synthetic)
         ):
             return
-        tree = layout.Layout(self.root)
-        ours = [tree.modality_dir(m) for m in layout.MODALITIES] + [tree.metadata_dir()]
-        # A partial tree is an interrupted generation, which generate() resumes; anything else is not ours to fill.
-        if self.root.exists() and any(self.root.iterdir()) and not any(p.is_dir() for p in ours):
-            raise layout.DatasetLayoutError(
-                f"{self.root} is not empty but holds no {self.version!r} dataset; refusing to generate synthetic "
-                "data into it. Delete it or point root at an empty or new folder",
-                self.root,
-            )
+        if _is_dataset(self.root, self.version):  # present; only its LiDAR sweeps are to render
+            from bev360.data import synthetic
+
+            synthetic.generate(out=self.root, **self.synthetic)
+            return
+        # Only into the default root, and only an empty folder or an interrupted generation (check_root).
+        check_root(self.root, self.version, self.synthetic, self.generate_into or self.root)
         from bev360.data import synthetic  # the generator is optional: only needed when asked for
 
         synthetic.generate(out=self.root, **self.synthetic)
@@ -286,6 +355,16 @@ class Dur360BEVDataModule(L.LightningDataModule):
     def split_frames(self) -> dict[str, int]:
         """Frames per split, ``{"train": n, "val": n, "test": n}`` (what the run record keeps)."""
         return {name: int(idx.size) for name, idx in self.split_indices().items()}
+
+    def data_fingerprint(self) -> str:
+        """The data set's identity for the run record: ``sha256:<split file digest, 16 hex>/<frame count>``.
+
+        Cheap (one small file hashed, the frames only counted): two runs with the same fingerprint split the same
+        frames the same way. It does not hash the frames themselves, so it misses frames edited in place.
+        """
+        self.split_indices()  # checks the layout and lists the frames (once)
+        digest = hashlib.sha256(layout.Layout(self.root).split_path(self.version).read_bytes()).hexdigest()
+        return f"sha256:{digest[:16]}/{len(self._stems)}"
 
     def _dataset(self, split: str) -> Dur360BEVDataset:
         return Dur360BEVDataset(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from bev360.errors import UserError
+
 #: The official tree (docs/reference.md#directory-tree), shown in every layout error so the fix is obvious.
 EXPECTED_TREE = """\
 <root>/
@@ -14,24 +16,29 @@ EXPECTED_TREE = """\
   metadata/       dataset_indices.pkl (ext: dataset_ext_indices.pkl, comp: dataset_comp_indices.pkl), os1.json
   md5sums.txt"""
 
-#: How to obtain a dataset in that tree.
+#: The one-line hint of a layout error: where the tree is described and how to get a data set in it.
+LAYOUT_HINT = (
+    "a data set root holds image/, labels/ and metadata/dataset_indices.pkl (docs/reference.md#directory-tree); "
+    "make one with `python -m bev360.data synth --out <dir>` or download the real one with "
+    "`python -m bev360.data download --out <dir>` and use data=dur360bev data.root=<dir>"
+)
+
+#: How to obtain a dataset in that tree (the help text of the data commands).
 HOW_TO_GET_DATA = """\
 Get the data with one of:
   python -m bev360.data download initial --out <dir>     (Hugging Face TomEeee/Dur360BEV, gated: accept the terms
-                                                          and run `huggingface-cli login` or set HF_TOKEN)
+                                                          and run `hf auth login` or set HF_TOKEN)
   python -m bev360.data synth --out <dir> --frames 240   (synthetic frames in the same layout)"""
 
 
-class DatasetLayoutError(Exception):
+class DatasetLayoutError(UserError):
     """A dataset root does not follow the Dur360BEV layout (missing or inconsistent files)."""
 
     def __init__(self, problem: str, root: str | Path | None = None, hint: bool = True) -> None:
         self.problem = problem
         self.root = None if root is None else Path(root)
-        parts = [problem if root is None else f"{problem} (dataset root: {root})"]
-        if hint:
-            parts += ["Expected layout:", EXPECTED_TREE, HOW_TO_GET_DATA]
-        super().__init__("\n".join(parts))
+        text = problem if root is None or str(root) in problem else f"{problem} (dataset root: {root})"
+        super().__init__(f"{text}; {LAYOUT_HINT}" if hint else text)
 
 
 class DatasetFormatError(DatasetLayoutError, ValueError):
