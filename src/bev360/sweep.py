@@ -22,11 +22,11 @@ def study_argv(argv: Sequence[str]) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Run (or resume) the study through ``bev360.train``'s Hydra entry point."""
-    from bev360.runs import null_group_overrides
+    from bev360.cli import check_train_config, hydra_command
     from bev360.train import main as train_main
 
-    sys.argv = [sys.argv[0], *null_group_overrides(study_argv(sys.argv[1:] if argv is None else argv))]
-    train_main()
+    args = study_argv(sys.argv[1:] if argv is None else argv)
+    hydra_command(train_main, "train", checks=(check_train_config,), argv=args)
 
 
 if __name__ == "__main__":

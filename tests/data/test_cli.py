@@ -34,7 +34,7 @@ def test_show_writes_frame_above_labelled_bev_panels(tmp_path: Path, capsys):
     assert pic.titles["frame"].endswith(f"with {len(labels)} 3D boxes")
     assert set(pic.titles) == {"frame", "seg", "center", "offset"}
     assert "range squares 100/50/20 m" in pic.legend
-    assert main(["show", str(root), "--index", "7", "--out", str(out)]) == 1
+    assert main(["show", str(root), "--index", "7", "--out", str(out)]) == 2
     assert "out of range" in capsys.readouterr().err
 
 
@@ -46,7 +46,7 @@ def test_show_takes_the_test_split_the_held_out_block(tiny_dataset: Path, tmp_pa
     assert held_out[0]["stem"] in capsys.readouterr().out and out.is_file()
     assert (
         main(["show", str(tiny_dataset), "--split", "test", "--index", str(len(held_out)), "--out", str(out)])
-        == 1
+        == 2
     )
     assert "'test' split" in capsys.readouterr().err
 
@@ -83,7 +83,7 @@ def test_synth_into_a_relative_folder(tmp_path: Path, monkeypatch, capsys):
 
 
 def test_synth_errors_are_reported_with_exit_1(small_set: Path, capsys):
-    assert main(["synth", "--out", str(small_set), "--frames", "4", "--seed", "9", "--height", "160"]) == 1
+    assert main(["synth", "--out", str(small_set), "--frames", "4", "--seed", "9", "--height", "160"]) == 2
     assert "seed=9" in capsys.readouterr().err
 
 

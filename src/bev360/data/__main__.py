@@ -15,6 +15,7 @@ from typing import Any
 
 from bev360.data import layout
 from bev360.data.errors import DatasetDownloadError, DatasetLayoutError
+from bev360.errors import USER_ERROR_EXIT, UserError
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -75,7 +76,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
     if not -len(dataset) <= args.index < len(dataset):
         print(f"error: --index {args.index} is out of range: the {args.split!r} split of {args.root} has "
               f"{len(dataset)} frames", file=sys.stderr)  # fmt: skip
-        return 1
+        return USER_ERROR_EXIT
     item = dataset[args.index]
     labels = layout.read_labels(dataset.layout.label_path(item["stem"]))
     picture = show_sample(item, labels=labels, grid=dataset.grid)
@@ -114,7 +115,6 @@ class _RefuseToken(argparse.Action):
         option_string: str | None = None,
     ) -> None:
         from bev360.data.download import TOKEN_ON_COMMAND_LINE
-        from bev360.errors import USER_ERROR_EXIT
 
         # The form of every refused input (one `error:` line, exit 2); the token itself is not echoed.
         parser.exit(USER_ERROR_EXIT, f"error: {TOKEN_ON_COMMAND_LINE}\n")
@@ -229,9 +229,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (DatasetLayoutError, DatasetDownloadError, ValueError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except (UserError, DatasetLayoutError, DatasetDownloadError, ValueError, OSError) as err:
+        # bad input (a folder, a file, an option): one line, exit 2, as every bev360 command
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
+        return USER_ERROR_EXIT
     except KeyboardInterrupt:
         print("\ninterrupted; run the same command again to resume", file=sys.stderr)
         return 130

@@ -76,7 +76,7 @@ class UnknownLabelClassWarning(UserWarning):
     """Label files name classes that the class map (``data.class_map``) does not know; they were ignored."""
 
 
-class DatasetDownloadError(RuntimeError):
+class DatasetDownloadError(UserError, RuntimeError):
     """Downloading, verifying, joining, extracting or merging the release archives failed."""
 
 
