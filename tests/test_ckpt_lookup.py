@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import pickle
+import shutil
 from collections import OrderedDict
 from pathlib import Path
 
@@ -12,7 +13,15 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from bev360.runs import NoLoadableCheckpointError, checkpoint_problem, find_last_checkpoint, resolve_ckpt_path
+from bev360.errors import UserError
+from bev360.runs import (
+    NoCheckpointError,
+    NoLoadableCheckpointError,
+    checkpoint_problem,
+    find_last_checkpoint,
+    resolve_ckpt_path,
+)
+from bev360.train import resume_in_place
 
 
 def write_run(logs: Path, run: str, mtime: float, step: int = 3, task: str = "train") -> Path:
@@ -76,7 +85,7 @@ def test_every_last_ckpt_broken_is_a_clear_error_naming_the_folder_and_each_file
     second = write_run(logs, "b", mtime=2_000_000)
     truncate(first)
     no_global_step(second)
-    with pytest.raises(NoLoadableCheckpointError) as info:
+    with pytest.raises(NoLoadableCheckpointError, match="last.ckpt files under") as info:
         find_last_checkpoint(logs, "train")
     message = str(info.value)
     assert f"none of the 2 last.ckpt files under {logs / 'train'} loads" in message
@@ -119,3 +128,96 @@ def test_ckpt_path_last_resolves_past_a_broken_checkpoint_and_skips_the_current_
 def test_checkpoint_problem_accepts_a_real_checkpoint(tmp_path: Path) -> None:
     assert checkpoint_problem(write_run(tmp_path, "ok", mtime=1_000_000)) is None
     assert "does not load" in checkpoint_problem(tmp_path / "missing.ckpt")
+
+
+def test_no_last_ckpt_names_the_task_the_folder_and_the_runs_found_there(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    (logs / "debug" / "runs" / "stopped_early").mkdir(parents=True)  # a run folder that saved nothing
+    with pytest.raises(
+        NoCheckpointError, match="1 run folder.s. there, none with checkpoints/last.ckpt"
+    ) as info:
+        find_last_checkpoint(logs, "debug")
+    assert f"no last.ckpt of task_name=debug under {logs / 'debug'}" in str(info.value)
+    assert "train `task_name" not in str(info.value)  # never tells to train a task whose run exists
+    assert isinstance(info.value, UserError) and isinstance(info.value, FileNotFoundError)
+
+
+# ------------------------------------------------------------------ resuming in place; a finished run is left alone
+
+
+def finished_run(logs: Path, run: str, epochs: int, steps: int, max_epochs: int, metrics: bool) -> Path:
+    """A run folder (``.hydra``) whose last.ckpt ends epoch ``epochs`` at step ``steps`` of a ``max_epochs`` run."""
+    folder = logs / "train" / "runs" / run
+    (folder / ".hydra").mkdir(parents=True)
+    path = folder / "checkpoints" / "last.ckpt"
+    path.parent.mkdir()
+    progress = {
+        "current": {"ready": epochs, "started": epochs, "processed": epochs - 1, "completed": epochs - 1}
+    }
+    torch.save(
+        {
+            "state_dict": {"w": torch.zeros(1)},
+            "global_step": steps,
+            "epoch": epochs - 1,
+            # saved at the last validation of epoch `epochs`: all its batches done, the epoch not yet marked so
+            "loops": {
+                "fit_loop": {"epoch_progress": progress, "epoch_loop.batch_progress": {"is_last_batch": True}}
+            },
+            "bev360_config": {"trainer": {"max_epochs": max_epochs, "max_steps": -1}},
+        },
+        path,
+    )
+    if metrics:
+        (folder / "metrics.json").write_text("{}")
+    return path
+
+
+def resume_args(logs: Path, *extra: str) -> list[str]:
+    return ["ckpt_path=last", f"paths.log_dir={logs}", "task_name=train", *extra]
+
+
+def test_resume_continues_in_the_checkpoints_run_folder(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    ckpt = finished_run(logs, "a_run", epochs=1, steps=3, max_epochs=2, metrics=False)
+    args = resume_args(logs, "trainer.max_epochs=2")
+    out = resume_in_place(args)
+    assert out == [*args[1:], f"ckpt_path='{ckpt}'", f"hydra.run.dir='{ckpt.parent.parent}'"]
+    # not a run folder (no .hydra): the resume starts a new folder, as before
+    shutil.rmtree(ckpt.parent.parent / ".hydra")
+    assert resume_in_place(args) == args
+
+
+@pytest.mark.parametrize(
+    ("epochs", "max_epochs", "metrics", "extra", "shown"),
+    [
+        (2, 2, False, [], "epoch 2 of 2, checkpoint: "),  # trained out, stopped before its test
+        (2, 2, True, [], "epoch 2 of 2, metrics: "),
+        (1, 2, True, [], "epoch 1 of 2, metrics: "),  # ended early (e.g. early stopping), recorded
+    ],
+)
+def test_resume_of_a_finished_run_says_so_in_one_line_exits_0_and_writes_nothing(
+    tmp_path: Path, capsys, epochs: int, max_epochs: int, metrics: bool, extra: list[str], shown: str
+) -> None:
+    logs = tmp_path / "logs"
+    ckpt = finished_run(logs, "done", epochs=epochs, steps=3 * epochs, max_epochs=max_epochs, metrics=metrics)
+    before = sorted(p for p in tmp_path.rglob("*"))
+    with pytest.raises(SystemExit, match="0"):
+        resume_in_place(resume_args(logs, f"trainer.max_epochs={max_epochs}", *extra))
+    (line,) = capsys.readouterr().out.splitlines()
+    run = ckpt.parent.parent
+    assert line.startswith(f"{run} already finished ({shown}")
+    assert line.endswith("nothing to resume — start a new run without ckpt_path, or raise trainer.max_epochs")
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+
+
+def test_raising_max_epochs_resumes_a_finished_run(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    ckpt = finished_run(logs, "done", epochs=2, steps=6, max_epochs=2, metrics=True)
+    out = resume_in_place(resume_args(logs, "trainer.max_epochs=4"))
+    assert f"hydra.run.dir='{ckpt.parent.parent}'" in out
+
+
+def test_hydra_flags_and_no_ckpt_path_leave_the_command_line_alone(tmp_path: Path) -> None:
+    assert resume_in_place(["seed=1"]) == ["seed=1"]
+    assert resume_in_place(["--help", "ckpt_path=last"]) == ["--help", "ckpt_path=last"]
+    assert resume_in_place(["ckpt_path=null"]) == ["ckpt_path=null"]

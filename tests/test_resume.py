@@ -8,7 +8,9 @@ with ``ckpt_path=last``; it must end where an uninterrupted run with the same se
 from __future__ import annotations
 
 import errno
+import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -19,10 +21,21 @@ import lightning as L
 import pytest
 import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.demos.boring_classes import BoringModel
 from torch.utils.data import DataLoader
+from torchdata.stateful_dataloader import StatefulDataLoader
 
-from bev360.callbacks import AtomicCheckpointIO, AtomicCheckpoints, ResumableModelCheckpoint
+from bev360.callbacks import (
+    AtomicCheckpointIO,
+    AtomicCheckpoints,
+    InterruptCheckpoint,
+    ResumableModelCheckpoint,
+    RNGStateCheckpoint,
+    StopRequested,
+    TrainingInterrupted,
+    training_progress,
+)
 from bev360.data.datamodule import BEVDataLoader, ResumableRandomSampler
 from bev360.train import train
 from helpers.config import fast_overrides
@@ -301,3 +314,227 @@ def test_sigkilled_run_resumes_to_the_same_step_lr_and_weights(
         if value.is_floating_point() and not torch.equal(value, at_kill["state_dict"][key])
     ]
     assert len(moved) > len(a) // 2
+
+
+# ------------------------------------------------------------- Ctrl-C / SIGTERM, then the printed resume command
+
+#: 6 training frames at batch 2: 3 steps in the one epoch. The run waits at the start of step 2's batch for the
+#: signal, so it stops after step 2: inside the first epoch, before any end-of-epoch checkpoint.
+PAUSE_STEP = 1
+SIGNAL_RUN = [o for o in KILL_RUN if not o.startswith("trainer.max_epochs")] + ["trainer.max_epochs=1"]
+
+
+def test_env() -> dict[str, str]:
+    tests = str(Path(__file__).resolve().parent)
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [tests, os.environ.get("PYTHONPATH")]))}
+
+
+def signalled_run(
+    tiny: Path, logs: Path, task: str, signum: int
+) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """``python -m bev360.train`` (through ``helpers.kill_at pause``) sent ``signum`` while it waits mid-epoch."""
+    from helpers.kill_at import PAUSE_MARKER
+
+    base = [o for o in fast_overrides(tiny, logs, logs) if not o.startswith("paths.output_dir")]
+    overrides = [*SIGNAL_RUN, *base, f"task_name={task}"]
+    command = [sys.executable, "-m", "helpers.kill_at", "pause", str(PAUSE_STEP), *overrides]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=test_env()
+    )
+    assert proc.stdout is not None
+    lines = []
+    for line in proc.stdout:  # blocks until the run waits for the signal (or ends)
+        lines.append(line)
+        if line.startswith(PAUSE_MARKER):
+            proc.send_signal(signum)
+            break
+    rest, _ = proc.communicate(timeout=600)
+    return subprocess.CompletedProcess(command, proc.returncode, "".join(lines) + rest, ""), overrides
+
+
+def run_dirs(logs: Path, task: str) -> list[Path]:
+    return sorted((logs / task / "runs").iterdir())
+
+
+def test_ctrl_c_mid_epoch_saves_the_step_prints_the_resume_command_and_that_resumes_in_place(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    logs = tmp_path / "logs"
+    stopped, overrides = signalled_run(tiny_dataset, logs, "ctrl_c", signal.SIGINT)
+    assert stopped.returncode == 130, stopped.stdout[-3000:]
+    (run,) = run_dirs(logs, "ctrl_c")
+    last = run / "checkpoints" / "last.ckpt"
+    at_stop = load(run)
+    assert at_stop["global_step"] == PAUSE_STEP + 1 and at_stop["epoch"] == 0  # the step reached, mid-epoch
+    assert sorted(p.name for p in last.parent.iterdir()) == [
+        "last.ckpt"
+    ]  # no end-of-epoch file: not at an end
+    assert not (run / "metrics.json").exists()  # not done
+    hints = [line for line in stopped.stdout.splitlines() if line.startswith("interrupted by SIGINT")]
+    assert len(hints) == 1, stopped.stdout[-3000:]
+    expected = " ".join(["python -m bev360.train", *map(shlex.quote, overrides), "ckpt_path=last"])
+    assert hints[0] == f"interrupted by SIGINT at step 2 (checkpoint: {last}); resume with: {expected}"
+
+    # the printed command, as a user would paste it
+    command = shlex.split(hints[0].split("resume with: ", 1)[1])
+    assert command[:3] == ["python", "-m", "bev360.train"]
+    resumed = subprocess.run(
+        [sys.executable, *command[1:]], capture_output=True, text=True, timeout=600, env=test_env()
+    )
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert run_dirs(logs, "ctrl_c") == [run]  # continued in its own folder, no other left behind
+    assert "dirpath has changed" not in resumed.stdout + resumed.stderr
+    record = json.loads((run / "metrics.json").read_text())
+    assert record["resumed_from"] == {"checkpoint": str(last), "global_step": 2}
+    assert record["steps"] == 3 and load(run)["global_step"] == 3
+    written = (run / "metrics.json").read_bytes()
+
+    # and once finished, ckpt_path=last says so and writes nothing
+    again = subprocess.run(
+        [sys.executable, *command[1:]], capture_output=True, text=True, timeout=600, env=test_env()
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"{run} already finished (epoch 1 of 1, metrics: {run / 'metrics.json'}); nothing to resume" in (
+        again.stdout
+    )
+    assert run_dirs(logs, "ctrl_c") == [run]
+    assert (run / "metrics.json").read_bytes() == written
+
+
+def test_sigterm_mid_epoch_saves_the_step_and_exits_143(tiny_dataset: Path, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    stopped, _ = signalled_run(tiny_dataset, logs, "sigterm", signal.SIGTERM)
+    assert stopped.returncode == 143, stopped.stdout[-3000:]
+    (run,) = run_dirs(logs, "sigterm")
+    assert load(run)["global_step"] == PAUSE_STEP + 1
+    assert not (run / "metrics.json").exists()
+    assert "interrupted by SIGTERM at step 2" in stopped.stdout and "resume with: python -m bev360.train" in (
+        stopped.stdout
+    )
+
+
+# ----------------------------------------------------------------- the interrupt callback, in process (BoringModel)
+
+
+class StatefulBoring(BoringModel):
+    """BoringModel on a loader that keeps its place in checkpoints, as the project's does."""
+
+    def train_dataloader(self) -> StatefulDataLoader:
+        data = torch.randn(16, 32, generator=torch.Generator().manual_seed(0))  # the same 16 rows in every fit
+        return StatefulDataLoader(list(data), batch_size=2)
+
+
+class SignalAtBatch(L.Callback):
+    """Send ``signum`` to this process during training batch ``batch`` (a global batch count) of the fit."""
+
+    def __init__(self, batch: int, signum: int = signal.SIGINT, times: int = 1) -> None:
+        self.batch, self.signum, self.times, self.seen = batch, signum, times, 0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        self.seen += 1
+        if self.seen == self.batch + 1:
+            for _ in range(self.times):
+                os.kill(os.getpid(), self.signum)  # delivered now, in this thread: the handler runs here
+
+
+def boring_fit(root: Path, *callbacks: L.Callback, ckpt: str | None = None, accumulate: int = 1) -> L.Trainer:
+    """2 epochs of 8 batches; ModelCheckpoint keeps last.ckpt in ``root/checkpoints``; seeded, deterministic."""
+    L.seed_everything(3, verbose=False)
+    trainer = L.Trainer(
+        default_root_dir=root,
+        max_epochs=2,
+        limit_val_batches=1,
+        num_sanity_val_steps=0,
+        accumulate_grad_batches=accumulate,
+        callbacks=[
+            ModelCheckpoint(dirpath=root / "checkpoints", save_last=True),
+            RNGStateCheckpoint(),
+            AtomicCheckpoints(),
+            *callbacks,
+        ],
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        deterministic=True,
+    )
+    trainer.fit(StatefulBoring(), ckpt_path=ckpt, weights_only=True)
+    return trainer
+
+
+def weights(trainer: L.Trainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in trainer.lightning_module.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def boring_reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, torch.Tensor]:
+    return weights(boring_fit(tmp_path_factory.mktemp("boring") / "full"))
+
+
+@pytest.mark.parametrize(
+    ("batch", "step", "epochs"),
+    [
+        (2, 3, 0),  # signal during batch 3 of 8: stops right after that step, mid-epoch
+        (7, 8, 1),  # during the epoch's last batch: stops after that epoch's validation, at its end
+    ],
+)
+def test_signal_stops_at_a_step_boundary_and_the_checkpoint_resumes_exactly(
+    tmp_path: Path, boring_reference: dict[str, torch.Tensor], batch: int, step: int, epochs: int
+) -> None:
+    before = signal.getsignal(signal.SIGINT)
+    interrupt = InterruptCheckpoint()
+    with pytest.raises(StopRequested) as info:
+        boring_fit(tmp_path, interrupt, SignalAtBatch(batch))
+    stopped = info.value.interrupted
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    assert (stopped.signum, stopped.step, stopped.checkpoint) == (signal.SIGINT, step, str(last))
+    assert stopped.exit_status == 130 and not stopped.training_done
+    assert signal.getsignal(signal.SIGINT) is before  # handlers given back
+    saved = torch.load(last, weights_only=True, map_location="cpu")
+    assert saved["global_step"] == step
+    assert training_progress(saved) == (epochs, step)
+
+    resumer = InterruptCheckpoint()
+    resumed = boring_fit(tmp_path, resumer, ckpt=str(last))
+    assert resumer.resumed_from == {"checkpoint": str(last), "global_step": step}
+    assert resumed.global_step == 16
+    got = weights(resumed)
+    assert [k for k in got if not torch.equal(got[k], boring_reference[k])] == []
+
+
+def test_signal_inside_an_accumulation_window_stops_at_the_windows_step(tmp_path: Path) -> None:
+    # 2 batches a step: a signal during batch 3 (the first of step 2's window) stops after batch 4, at step 2
+    with pytest.raises(StopRequested) as info:
+        boring_fit(tmp_path, InterruptCheckpoint(), SignalAtBatch(2, signal.SIGTERM), accumulate=2)
+    assert (info.value.interrupted.step, info.value.interrupted.exit_status) == (2, 143)
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 2
+
+
+def test_second_ctrl_c_stops_at_once_without_saving(tmp_path: Path) -> None:
+    # Lightning's own interrupt: graceful shutdown and exit status 1, the checkpoint folder as it was (empty)
+    with pytest.raises(SystemExit, match="1"):
+        boring_fit(tmp_path, InterruptCheckpoint(), SignalAtBatch(2, times=2))
+    assert not (tmp_path / "checkpoints").exists() or not any((tmp_path / "checkpoints").iterdir())
+
+
+def test_signal_during_the_last_epochs_end_stops_before_the_test(tmp_path: Path) -> None:
+    with pytest.raises(StopRequested) as info:
+        boring_fit(tmp_path, InterruptCheckpoint(), SignalAtBatch(15))
+    stopped = info.value.interrupted
+    assert stopped.training_done and stopped.step == 16
+    assert (
+        "before the test; nothing to resume, evaluate it with: python -m bev360.eval ckpt_path="
+        in stopped.hint
+    )
+
+
+def test_hint_names_the_step_and_the_resume_command_shell_quoted() -> None:
+    stopped = TrainingInterrupted(
+        signal.SIGINT, 37, "/r/last.ckpt", overrides=["seed=1", "data.root=/a b", "ckpt_path=x"]
+    )
+    assert stopped.hint == (
+        "interrupted by SIGINT at step 37 (checkpoint: /r/last.ckpt); resume with: "
+        "python -m bev360.train seed=1 'data.root=/a b' ckpt_path=last"
+    )
+    early = TrainingInterrupted(signal.SIGTERM, 0, None, overrides=["seed=1"])
+    assert early.hint.endswith("nothing saved, start again with: python -m bev360.train seed=1")
+    assert early.exit_status == 143

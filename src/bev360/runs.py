@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from bev360.config import CONFIG_DIR as CONFIG_DIR
 from bev360.config import SWEEPS_DIR as SWEEPS_DIR
+from bev360.errors import UserError
 from bev360.metrics import count_parameters
 from bev360.record import METRICS_FILE as METRICS_FILE
 from bev360.record import RunRecord, write_record
@@ -193,7 +194,11 @@ def hydra_choices() -> dict[str, str]:
     return {str(k): str(v) for k, v in choices.items() if v is not None and not str(k).startswith("hydra/")}
 
 
-class NoLoadableCheckpointError(FileNotFoundError):
+class NoCheckpointError(UserError, FileNotFoundError):
+    """``ckpt_path=last`` found no ``last.ckpt`` of an earlier run of the task."""
+
+
+class NoLoadableCheckpointError(UserError, FileNotFoundError):
     """``ckpt_path=last`` found checkpoints, but none of them loads."""
 
 
@@ -212,9 +217,15 @@ def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Pat
         if skip is None or skip not in p.resolve().parents
     ]
     if not found:
-        raise FileNotFoundError(
-            f"ckpt_path=last: no {base}/runs/*/checkpoints/last.ckpt found; train `task_name={task_name}` first "
-            "or pass ckpt_path=/path/to/file.ckpt"
+        runs = [p for pattern in ("runs/*", "multiruns/*/*") for p in base.glob(pattern) if p.is_dir()]
+        seen = (
+            f"{len(runs)} run folder(s) there, none with checkpoints/last.ckpt (stopped before their first save?)"
+            if runs
+            else "no run of it there yet"
+        )
+        raise NoCheckpointError(
+            f"ckpt_path=last: no last.ckpt of task_name={task_name} under {base} ({seen}); start a new run "
+            "without ckpt_path, or pass ckpt_path=/path/to/file.ckpt"
         )
     skipped = []
     for path in sorted(found, key=lambda p: p.stat().st_mtime, reverse=True):

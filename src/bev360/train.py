@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from collections.abc import Mapping
@@ -14,7 +15,15 @@ from hydra.utils import instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from bev360.callbacks import AtomicCheckpoints, BEVPictureLogger, RNGStateCheckpoint
+from bev360.callbacks import (
+    AtomicCheckpoints,
+    BEVPictureLogger,
+    InterruptCheckpoint,
+    RNGStateCheckpoint,
+    StopRequested,
+    TrainingInterrupted,
+)
+from bev360.cli import check_train_config, hydra_command
 from bev360.config import check_config
 from bev360.record import HEADLINE_FIELDS, RunRecord
 from bev360.runs import (
@@ -36,6 +45,7 @@ from bev360.runs import (
     resolved_config,
     seed_run,
     task_wrapper,
+    user_errors,
     write_metrics,
 )
 
@@ -73,13 +83,21 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     callbacks.append(RNGStateCheckpoint())
     # Always on: a killed or full-disk write never replaces a good checkpoint with a torn one.
     callbacks.append(AtomicCheckpoints())
+    # Always on: Ctrl-C / SIGTERM saves a resume point at the current step and stops (TrainingInterrupted).
+    interrupt = InterruptCheckpoint()
+    callbacks.append(interrupt)
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     log_hyperparameters(cfg, model, loggers)
 
     val_metrics: dict[str, float] = {}
     paths: dict[str, str | None] = {"checkpoint": None, "best_checkpoint": None}
     if cfg.get("train", True):
-        trainer.fit(model, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=True)
+        try:
+            trainer.fit(model, datamodule=datamodule, ckpt_path=resolve_ckpt_path(cfg), weights_only=True)
+        except StopRequested as stop:
+            # no metrics.json: the run is not done; the overrides are for the resume command it prints
+            stop.interrupted.overrides = command_line_overrides()
+            raise stop.interrupted from None
         val_metrics = float_metrics(trainer.callback_metrics)
         # Read now: testing a checkpoint restores the callback state stored in it, with older paths.
         callback = trainer.checkpoint_callback
@@ -106,6 +124,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         checkpoints=paths,
         splits=split_fields(datamodule),
     )
+    if interrupt.resumed_from is not None:  # the record names the run it continues
+        record.extra["resumed_from"] = interrupt.resumed_from
     assert record.metrics_json is not None  # run_summary always sets it
     write_metrics(record.metrics_json, record)
     publish_wandb_summary(loggers, record)
@@ -228,6 +248,124 @@ def main(cfg: DictConfig) -> float | None:
     return float(metrics[name])
 
 
+def command_line_overrides() -> list[str] | None:
+    """The overrides this run was started with (Hydra's task overrides), or None outside a Hydra run."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return [str(o) for o in HydraConfig.get().overrides.task]
+
+
+def _quoted_override(key: str, value: str | Path) -> str:
+    """``key='value'``: a path as one Hydra value, whatever it holds (commas, spaces, ``=``)."""
+    # Hydra keeps a backslash as it is, except before a quote or the closing quote, where it escapes
+    text = re.sub(r"(\\*)('|$)", lambda m: m.group(1) * 2 + ("\\'" if m.group(2) else ""), str(value))
+    return f"{key}='{text}'"
+
+
+def checkpoint_run_dir(ckpt: Path) -> Path | None:
+    """The run folder a checkpoint belongs to (``<run>/checkpoints/<file>.ckpt`` with ``<run>/.hydra``), else None."""
+    run = ckpt.resolve().parent.parent
+    if ckpt.resolve().parent.name != "checkpoints" or not (run / ".hydra").is_dir():
+        return None
+    return run
+
+
+def finished_message(ckpt: Path, checkpoint: Mapping[str, Any], cfg: DictConfig) -> str | None:
+    """Why resuming ``ckpt`` under ``cfg`` would train nothing (its run is finished), else None.
+
+    Finished: the checkpoint has done the epochs or steps ``cfg.trainer`` asks for, or its run folder holds
+    metrics.json and ``cfg`` asks for no more epochs or steps than the run was trained with.
+    """
+    from bev360.callbacks import training_progress
+    from bev360.lit_module import CONFIG_KEY
+
+    epochs, steps = training_progress(checkpoint)
+    max_epochs = OmegaConf.select(cfg, "trainer.max_epochs", default=None)
+    max_steps = OmegaConf.select(cfg, "trainer.max_steps", default=-1)
+    steps_done = max_steps is not None and max_steps >= 0 and steps >= max_steps
+    epochs_done = max_epochs is not None and max_epochs >= 0 and epochs >= max_epochs
+    run = checkpoint_run_dir(ckpt)
+    metrics = run / METRICS_FILE if run is not None else None
+    stored = checkpoint.get(CONFIG_KEY)
+    trained = stored.get("trainer") if isinstance(stored, Mapping) else None
+    budget_raised = isinstance(trained, Mapping) and (
+        (max_epochs, max_steps) != (trained.get("max_epochs"), trained.get("max_steps", -1))
+    )
+    recorded = metrics is not None and metrics.is_file() and not budget_raised
+    if not (steps_done or epochs_done or recorded):
+        return None
+    where = run if run is not None else ckpt
+    of = f"epoch {epochs}" + (f" of {max_epochs}" if max_epochs is not None and max_epochs >= 0 else "")
+    if steps_done and not epochs_done:
+        of = f"step {steps} of {max_steps}"
+    shown = f"metrics: {metrics}" if metrics is not None and metrics.is_file() else f"checkpoint: {ckpt}"
+    raise_key = "trainer.max_steps" if steps_done and not epochs_done else "trainer.max_epochs"
+    return (
+        f"{where} already finished ({of}, {shown}); nothing to resume — start a new run without ckpt_path, "
+        f"or raise {raise_key}"
+    )
+
+
+def resume_in_place(args: list[str]) -> list[str]:
+    """A plain command line with ``ckpt_path`` continues the run folder of its checkpoint; a finished one stops.
+
+    ``ckpt_path=last`` (or a path) whose checkpoint lies in a run folder becomes that file, with
+    ``hydra.run.dir=<that folder>``, so the resumed run writes its checkpoints, logs and one metrics.json where it
+    left off (Lightning sees the same checkpoint folder). A checkpoint whose run is finished
+    (:func:`finished_message`) prints one line and exits 0, writing nothing. Command lines with Hydra flags, a
+    run dir of their own, or that do not compose are left as they are (the front door reports what is wrong).
+    """
+    from hydra.core.global_hydra import GlobalHydra
+
+    from bev360.config import compose_config
+    from bev360.runs import find_last_checkpoint, read_checkpoint
+
+    given = [a for a in args if _override_key(a) == "ckpt_path"]
+    own_dir = any(_override_key(a) in ("hydra.run.dir", "paths.output_dir") for a in args)
+    if not given or any(a.startswith("-") for a in args):
+        return args
+    value = given[-1].partition("=")[2].strip("'\"")
+    if value in ("", "null", "None", "~"):
+        return args
+    try:
+        cfg = compose_config("train", args)
+        log_dir, task_name = str(cfg.paths.log_dir), str(cfg.task_name)
+    except Exception:  # noqa: BLE001  the front door composes again and says what is wrong
+        return args
+    finally:
+        GlobalHydra.instance().clear()
+    ckpt = find_last_checkpoint(log_dir, task_name) if value == "last" else Path(value)
+    if not ckpt.is_file():
+        return args  # resolve_ckpt_path names the missing file
+    message = finished_message(ckpt, read_checkpoint(ckpt), cfg)
+    if message is not None:
+        print(message, flush=True)
+        raise SystemExit(0)
+    run = checkpoint_run_dir(ckpt)
+    if run is None or own_dir:
+        return args
+    rest = [a for a in args if _override_key(a) != "ckpt_path"]
+    return [*rest, _quoted_override("ckpt_path", ckpt.resolve()), _quoted_override("hydra.run.dir", run)]
+
+
+def _override_key(override: str) -> str:
+    return override.partition("=")[0].lstrip("+~")
+
+
+def cli(argv: list[str] | None = None) -> None:
+    """``python -m bev360.train [overrides]``: resume in place (:func:`resume_in_place`), run behind the front door;
+    a run stopped by SIGINT / SIGTERM prints its resume command and exits 130 / 143."""
+    args = null_group_overrides(list(sys.argv[1:] if argv is None else argv))
+    try:
+        with user_errors():
+            args = resume_in_place(args)
+        hydra_command(main, "train", checks=(check_train_config,), argv=args)
+    except TrainingInterrupted as stop:
+        print(stop.hint, file=sys.stderr, flush=True)
+        raise SystemExit(stop.exit_status) from None
+
+
 if __name__ == "__main__":
-    sys.argv = null_group_overrides(sys.argv)
-    main()
+    cli()
