@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from bev360 import record as rec
+from bev360.errors import UserError
 from bev360.record import (
     HEADLINE_FIELDS,
     LEGACY_VERSION,
@@ -23,8 +24,10 @@ from bev360.record import (
     RecordNotFoundError,
     RunRecord,
     read_record,
+    run_kind,
     write_record,
 )
+from helpers import report_fixtures as fx
 
 
 def full_record(tmp: Path) -> RunRecord:
@@ -33,6 +36,7 @@ def full_record(tmp: Path) -> RunRecord:
     return RunRecord(
         task_name="train",
         experiment="quickstart",
+        kind="train",
         stage="test",
         iou_100=0.3125,
         iou_50=0.42,
@@ -57,12 +61,14 @@ def full_record(tmp: Path) -> RunRecord:
         image_size=[640, 1280],
         batch_size=4,
         data_root="/data/dur360bev",
+        data_fingerprint="sha256:0123456789abcdef/480",
         wall_time_s=12.5,
         git_rev="0123abc-dirty",
         output_dir=str(run),
         run_dir=str(run),
         ckpt_path=str(run / "checkpoints" / "best.ckpt"),
         checkpoint=str(run / "checkpoints" / "last.ckpt"),
+        evaluated_ckpt=None,
         best_checkpoint=str(run / "checkpoints" / "best.ckpt"),
         metrics_json=str(run / METRICS_FILE),
         bev_picture=str(run / "bev" / "bev_val.png"),
@@ -157,12 +163,47 @@ def test_a_wrong_schema_version_is_refused_naming_the_file(tmp_path, version, wo
     assert refused.value.path == str(path) and str(refused.value).startswith(f"{path}: ")
 
 
+def test_a_version_1_file_reads_under_version_2_with_the_new_fields_null(tmp_path):
+    # What bev360 wrote at version 1: an eval record, before `kind`, `data_fingerprint` and `evaluated_ckpt`.
+    v1 = {
+        "schema_version": 1,
+        "task_name": "eval",
+        "stage": "test",
+        "iou_100": 0.3,
+        "seed": 0,
+        "train_seed": 2,
+    }
+    v1.update(data_root="data/tiny", checkpoint="/runs/a/last.ckpt", split_frames={"train": 40, "test": 8})
+    old = read_record(write_json(tmp_path / METRICS_FILE, v1))
+    assert SCHEMA_VERSION == 2 and old.schema_version == 1 and old.extra == {}
+    assert (old.kind, old.data_fingerprint, old.evaluated_ckpt) == (None, None, None)
+    assert (old.train_seed, old.data_root, old.split_frames) == (2, "data/tiny", {"train": 40, "test": 8})
+    assert run_kind(old.to_dict()) == "eval"  # told apart by the training seed only eval writes
+    again = read_record(write_record(tmp_path / "new" / METRICS_FILE, old))
+    assert again.schema_version == 2 and dataclasses.replace(again, schema_version=1) == old
+
+
+@pytest.mark.parametrize(
+    ("fields", "kind"),
+    [
+        ({"kind": "eval"}, "eval"),
+        ({"kind": "train", "train_seed": 3}, "train"),  # a set kind wins
+        ({"train_seed": 0}, "eval"),
+        ({"task_name": "eval"}, "eval"),
+        ({"task_name": "train", "seed": 0}, "train"),
+        ({}, "train"),
+    ],
+)
+def test_the_kind_of_a_record_and_of_one_older_than_the_field(fields, kind):
+    assert run_kind(RunRecord(**fields).to_dict()) == kind
+
+
 # ---------------------------------------------------------------------------------------- bad inputs
 
 
 def test_a_missing_file_says_which_and_who_writes_it(tmp_path):
     path = tmp_path / "nowhere" / METRICS_FILE
-    with pytest.raises(RecordNotFoundError) as missing:
+    with pytest.raises(RecordNotFoundError, match="bev360.train") as missing:
         read_record(path)
     assert isinstance(missing.value, FileNotFoundError) and isinstance(missing.value, RecordError)
     assert str(path) in str(missing.value) and "bev360.train" in str(missing.value)
@@ -210,6 +251,9 @@ def test_json_that_is_not_an_object_is_refused(tmp_path, payload, kind):
         ({"steps": -2}, "`steps` must be ≥ 0"),
         ({"sampler": 3}, "`sampler` must be a string"),
         ({"stage": "train"}, "`stage` must be one of val, test"),
+        ({"kind": "predict"}, "`kind` must be one of train, eval"),
+        ({"kind": ["eval"]}, "`kind` must be a string"),
+        ({"data_fingerprint": 480}, "`data_fingerprint` must be a string"),
         ({"val": {"iou_100": "x"}}, "`val.iou_100` must be a finite number, got 'x'"),
         ({"test": [0.3]}, "`test` must be an object"),
         ({"image_size": [640]}, "`image_size` must be [height, width]"),
@@ -218,10 +262,32 @@ def test_json_that_is_not_an_object_is_refused(tmp_path, payload, kind):
 )
 def test_a_wrong_field_type_is_refused_naming_file_and_field(tmp_path, fields, words):
     path = write_json(tmp_path / METRICS_FILE, {"schema_version": SCHEMA_VERSION, "iou_100": 0.3, **fields})
-    with pytest.raises(RecordError) as refused:
+    with pytest.raises(RecordError, match=METRICS_FILE) as refused:
         read_record(path)
     assert words in str(refused.value)
     assert refused.value.path == str(path) and refused.value.reason in str(refused.value)
+
+
+MALFORMED = {
+    **{name: text for name, (text, _) in fx.MALFORMED.items()},
+    "deep schema_version": '{"schema_version": ' + "[" * 900 + "]" * 900 + "}",
+    "deep extra, decodable": '{"iou_100": 0.3, "note": ' + "[" * 40 + "]" * 40 + "}",
+    "surrogate in a metric name": '{"val": {"iou_100\\udfff": 0.3}}',
+    "integer past Python's limit": '{"steps": ' + "9" * 5000 + "}",
+    "object for a list": '{"image_size": {"h": 64, "w": 128}}',
+    "list for an object": '{"split_frames": [40, 8]}',
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_every_malformed_file_is_a_record_error_that_can_be_printed(tmp_path, case):
+    path = tmp_path / METRICS_FILE
+    path.write_text(MALFORMED[case], encoding="utf-8")
+    with pytest.raises(RecordError, match=r"`|JSON|nested|decoded") as refused:
+        read_record(path)
+    assert isinstance(refused.value, UserError) and isinstance(refused.value, ValueError)
+    assert refused.value.path == str(path) and len(str(refused.value)) < 600
+    str(refused.value).encode("utf-8")  # quotable as it is: no surrogate of the file in the message
 
 
 def test_constructing_a_bad_record_fails_at_once():

@@ -6,18 +6,27 @@ reading results never loads torch, Lightning or Hydra.
 
 Schema versions:
 
-- **1**, the current one: the fields of :class:`RunRecord`, with ``"schema_version": 1`` first in the file.
-  ``split_frames`` and ``val_source`` were added within version 1: new optional fields change what no existing
-  field means, so older version-1 files read unchanged, with ``split_frames`` empty and ``val_source`` null
-  (those runs validated on the held-out test block, as ``val_source: test_block`` says), and an older bev360
-  keeps the two keys of a newer file among the unknown ones.
-- **0**: files written before the version key existed. They hold the same fields, so they read unchanged, as
-  version 0 (``read_record(path, legacy=False)`` refuses them instead). Writing always stamps the current
-  version, so a version-0 record written back becomes version 1.
+- **2**, the current one: version 1 plus what makes two runs comparable and tells an evaluation from a
+  training run: ``kind`` (``train`` or ``eval``), ``data_fingerprint`` (the data set's split file and
+  frame count, ``bev360.data.Dur360BEVDataModule.data_fingerprint``) beside ``data_root`` (now the
+  resolved absolute folder, for training runs too) and ``evaluated_ckpt`` (eval: the checkpoint it
+  evaluated). Train and eval also fill ``image_size`` with the size the network saw (the camera's when
+  ``data.image_size`` is null).
+- **1**: the version-2 fields less those three; ``"schema_version": 1`` first in the file.
+  ``split_frames`` and ``val_source`` were added within version 1, so older version-1 files read with
+  ``split_frames`` empty and ``val_source`` null (those runs validated on the held-out test block).
+- **0**: files written before the version key existed, with the fields of version 1. They read as
+  version 0 (``read_record(path, legacy=False)`` refuses them instead).
 
-A reader refuses versions newer than :data:`SCHEMA_VERSION`: a later bev360 may have changed what a field
-means. Keys the schema does not know are kept, unchecked, in :attr:`RunRecord.extra` and written back as
-they were.
+Version 0 and 1 files read unchanged under version 2: a field they lack is null (``split_frames``
+empty), and nothing is filled in (a version-1 eval record has ``kind`` null; :func:`run_kind` tells it
+apart by its ``train_seed``). Writing always stamps the current version, so an older record written
+back becomes version 2. A reader refuses versions newer than :data:`SCHEMA_VERSION`: a later bev360 may
+have changed what a field means. Keys the schema does not know are kept in :attr:`RunRecord.extra`,
+checked only for their text and depth, and written back as they were.
+
+Every malformed file, whatever is wrong with it (not JSON, nested too deep, text that is not Unicode, a
+wrong type), raises :class:`RecordError` naming the file and the field, and nothing else.
 """
 
 from __future__ import annotations
@@ -32,14 +41,18 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from bev360.errors import UserError
+
 #: The file name of a run record in its run folder.
 METRICS_FILE = "metrics.json"
 #: The version this module writes, and the newest it reads.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: The version given to records without ``schema_version`` (written before the key existed).
 LEGACY_VERSION = 0
 #: Where the headline figures of a record come from.
 STAGES = ("val", "test")
+#: What a record is the result of (``kind``): a training run, or an evaluation of a checkpoint.
+KINDS = ("train", "eval")
 #: The splits whose frames a record counts (``split_frames``).
 SPLITS = ("train", "val", "test")
 #: IoU fields, by the side of the square around the car in metres.
@@ -58,7 +71,11 @@ PARAM_FIELDS: Mapping[str, str] = {
 }
 
 
-class RecordError(ValueError):
+#: How deep lists and objects may nest in the keys the schema does not define (its own fields nest twice at most).
+MAX_EXTRA_DEPTH = 32
+
+
+class RecordError(UserError, ValueError):
     """A run record that cannot be read or written; the message names the file, the field and the fix."""
 
     def __init__(self, reason: str, path: str | os.PathLike[str] | None = None) -> None:
@@ -104,6 +121,7 @@ class RunRecord:
     # What ran.
     task_name: str | None = _kind("str")
     experiment: str | None = _kind("str")  # the experiment= option, if any
+    kind: str | None = _kind("run_kind")  # "train" or "eval" (version 2; null in older records)
     stage: str | None = _kind("stage")  # "val" or "test": where the headline figures below come from
     # Headline figures: IoUs as fractions, parameters in millions, 100·IoU_100 / params_m.
     iou_100: float | None = _kind("fraction")
@@ -121,7 +139,7 @@ class RunRecord:
     # The model.
     sampler: str | None = _kind("str")
     backbone: str | None = _kind("str")
-    loss: str | None = _kind("str")  # the segmentation loss: "focal" or "bce"
+    loss: str | None = _kind("str")  # the segmentation loss by name: "focal", "bce", ...
     gamma: float | None = _kind("nonneg")  # focal-loss γ
     compat: str | None = _kind("str")
     neck: str | None = _kind("str")
@@ -133,7 +151,8 @@ class RunRecord:
     precision: str | None = _kind("str")
     image_size: list[int] | None = _kind("size")  # [height, width] of the input frames
     batch_size: int | None = _kind("count")
-    data_root: str | None = _kind("str")  # eval: the data set evaluated on
+    data_root: str | None = _kind("str")  # the data set's folder (absolute from version 2; train too)
+    data_fingerprint: str | None = _kind("str")  # sha256 of the split file and the frame count (version 2)
     wall_time_s: float | None = _kind("nonneg")
     git_rev: str | None = _kind("str")
     # Where things are: the run folder (output_dir and run_dir name the same one), checkpoints, files written.
@@ -141,6 +160,7 @@ class RunRecord:
     run_dir: str | None = _kind("str")
     ckpt_path: str | None = _kind("str")  # the checkpoint the headline figures came from
     checkpoint: str | None = _kind("str")  # train: last.ckpt; eval: the checkpoint evaluated
+    evaluated_ckpt: str | None = _kind("str")  # eval: the checkpoint evaluated (version 2); train: null
     best_checkpoint: str | None = _kind("str")
     metrics_json: str | None = _kind("str")
     bev_picture: str | None = _kind("str")
@@ -152,10 +172,24 @@ class RunRecord:
         self._check()
 
     def _check(self) -> None:
+        if not isinstance(self.extra, dict) or not all(isinstance(k, str) for k in self.extra):
+            raise RecordError(f"`extra` must map names to values, got {_shown(self.extra)}")
+        # Text and depth first: the messages below quote values, which must be printable and finite to quote.
+        for name, value in [
+            (f.name, getattr(self, f.name)) for f in fields(self) if f.name != "extra"
+        ] + list(self.extra.items()):
+            problem = _structure_problem(value)
+            if problem is None and not _is_text(name):
+                problem = "has a name that is not valid Unicode text (an unpaired surrogate)"
+            if problem is not None:
+                raise RecordError(
+                    f"`{_printable(name)}` {problem}; this file was not written by bev360 as it is: "
+                    "rerun the run or delete the file"
+                )
         version = self.schema_version
         if isinstance(version, bool) or not isinstance(version, int):
             raise RecordError(
-                f"`schema_version` must be an integer, got {version!r}; this is not a bev360 run record"
+                f"`schema_version` must be an integer, got {_shown(version)}; this is not a bev360 run record"
             )
         if version > SCHEMA_VERSION:
             raise RecordError(
@@ -170,8 +204,6 @@ class RunRecord:
             kind = f.metadata.get("kind")
             if kind is not None:
                 setattr(self, f.name, _checked(f.name, kind, getattr(self, f.name)))
-        if not isinstance(self.extra, dict) or not all(isinstance(k, str) for k in self.extra):
-            raise RecordError(f"`extra` must map names to values, got {self.extra!r}")
         clash = sorted(set(self.extra) & _FIELD_NAMES)
         if clash:
             raise RecordError(f"`extra` holds schema fields {clash}; set them as fields of the record")
@@ -235,6 +267,62 @@ class RunRecord:
 _FIELD_NAMES = frozenset(f.name for f in fields(RunRecord)) - {"extra"}
 
 
+def run_kind(data: Mapping[str, Any]) -> str:
+    """What a record (a RunRecord's ``to_dict()`` or a report record) is the result of: ``train`` or ``eval``.
+
+    ``kind`` where it is set; a record from before the field (version 0 or 1) is an eval when it names the seed
+    that trained its checkpoint (``train_seed``, which only eval writes) or its task is ``eval``, else training.
+    """
+    kind = data.get("kind")
+    if kind in KINDS:
+        return str(kind)
+    return "eval" if data.get("train_seed") is not None or data.get("task_name") == "eval" else "train"
+
+
+def _is_text(text: str) -> bool:
+    """Whether ``text`` is valid Unicode (no unpaired surrogate), i.e. can be written as UTF-8 (HTML, JSON)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _printable(text: str) -> str:
+    """``text`` with unpaired surrogates escaped (``\\ud800``), so a message about it can be printed and written."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters: a message quotes a wrong value, not a megabyte of it."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _structure_problem(value: Any, max_depth: int = MAX_EXTRA_DEPTH) -> str | None:
+    """What makes a decoded JSON value unfit for a record (too deep, text that is not Unicode), or None.
+
+    Walked with an explicit stack, not recursion: the point is to refuse nesting before anything recurses into it.
+    """
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, str):
+            if not _is_text(item):
+                quoted = _printable(item)[:60]
+                return f'holds text that is not valid Unicode (an unpaired surrogate in "{quoted}")'
+            continue
+        if isinstance(item, (dict, list, tuple)):
+            if depth >= max_depth:
+                return f"nests lists or objects deeper than {max_depth} levels"
+            if isinstance(item, dict):
+                stack.extend((k, depth + 1) for k in item)
+                stack.extend((v, depth + 1) for v in item.values())
+            else:
+                stack.extend((v, depth + 1) for v in item)
+    return None
+
+
 def _json_type(value: Any) -> str:
     """How JSON calls the type of a decoded value (arrays as ``list``, the word most readers know)."""
     if value is None:
@@ -249,19 +337,25 @@ def _json_type(value: Any) -> str:
 
 
 def _number(name: str, value: Any, nullable: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+    number = math.nan
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond any float (JSON allows 400 digits)
+            pass
+    if not math.isfinite(number):
         raise RecordError(
-            f"`{name}` must be a finite number{' or null' if nullable else ''}, got {value!r} "
+            f"`{name}` must be a finite number{' or null' if nullable else ''}, got {_shown(value)} "
             f"({_json_type(value)}); write it as a JSON number"
         )
-    return float(value)
+    return number
 
 
 def _integer(name: str, value: Any) -> int:
     if isinstance(value, float) and value.is_integer():
         value = int(value)  # JSON writers may print an integral float (3.0)
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise RecordError(f"`{name}` must be an integer or null, got {value!r} ({_json_type(value)})")
+        raise RecordError(f"`{name}` must be an integer or null, got {_shown(value)} ({_json_type(value)})")
     return int(value)
 
 
@@ -290,13 +384,15 @@ def _checked(name: str, kind: str, value: Any) -> Any:
         return {str(k): _number(f"{name}.{k}", v, nullable=False) for k, v in value.items()}
     if value is None:
         return None
-    if kind in ("str", "stage"):
+    if kind in ("str", "stage", "run_kind"):
         if isinstance(value, os.PathLike):
             value = os.fspath(value)
         if not isinstance(value, str):
-            raise RecordError(f"`{name}` must be a string or null, got {value!r} ({_json_type(value)})")
+            raise RecordError(f"`{name}` must be a string or null, got {_shown(value)} ({_json_type(value)})")
         if kind == "stage" and value not in STAGES:
-            raise RecordError(f"`{name}` must be one of {', '.join(STAGES)} or null, got {value!r}")
+            raise RecordError(f"`{name}` must be one of {', '.join(STAGES)} or null, got {_shown(value)}")
+        if kind == "run_kind" and value not in KINDS:
+            raise RecordError(f"`{name}` must be one of {', '.join(KINDS)} or null, got {_shown(value)}")
         return value
     if kind in ("int", "count"):
         out = _integer(name, value)
@@ -310,7 +406,9 @@ def _checked(name: str, kind: str, value: Any) -> Any:
             or len(value) != 2
             or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v <= 0 for v in value)
         ):
-            raise RecordError(f"`{name}` must be [height, width] in positive integers or null, got {value!r}")
+            raise RecordError(
+                f"`{name}` must be [height, width] in positive integers or null, got {_shown(value)}"
+            )
         return [int(v) for v in value]
     number = _number(name, value)
     if kind == "fraction" and not 0.0 <= number <= 1.0:
@@ -352,6 +450,17 @@ def read_record(path: str | os.PathLike[str], *, legacy: bool = True) -> RunReco
         raise RecordError(
             f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}; the file is cut short or was "
             "edited by hand: rerun the run or delete the file",
+            path,
+        ) from None
+    except ValueError as err:  # not a JSONDecodeError: an integer longer than Python converts (4300 digits)
+        raise RecordError(
+            f"cannot be decoded ({_shown(str(err))}); this is not a run record: delete it or rerun the run",
+            path,
+        ) from None
+    except RecursionError:
+        raise RecordError(
+            f"lists or objects nested too deep to decode (a record nests {MAX_EXTRA_DEPTH} levels at most); "
+            "this is not a run record: delete it or rerun the run",
             path,
         ) from None
     return RunRecord.from_dict(data, source=path, legacy=legacy)

@@ -19,6 +19,8 @@ CONFIGS = (
 )
 GAMMAS = (0.0, 0.5, 1.0, 2.0, 5.0)
 SEEDS = (0, 1)
+#: Configuration fields of ``fake_metrics`` beyond sampler, backbone and parameters (a filled trial holds them too).
+CONFIG_KEYS = ("loss", "experiment", "steps", "stage", "compat")
 
 
 @dataclass
@@ -140,9 +142,13 @@ def write_study(
     n_failed: int = 2,
     n_pruned: int = 1,
     storage: str | None = None,
+    filled: bool = True,
 ) -> str:
     """An Optuna study like the sweep driver's (SQLite at ``db`` unless ``storage`` is given, e.g. ``journal:…``):
-    COMPLETE trials with IoU user attrs, plus failed (the first with an error message) and pruned ones."""
+    COMPLETE trials with IoU user attrs, plus failed (the first with an error message) and pruned ones.
+
+    ``filled``: the trials also hold the configuration fields of ``fake_metrics`` (loss, experiment, steps, stage,
+    compat), as a trial does once its run's metrics.json is read; without, only what the sweeper stores."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -158,6 +164,8 @@ def write_study(
         m = fake_metrics(sampler, backbone, 8.40, 0.33, 2.0, gamma, seed=100 + i)
         attrs = {k: m[k] for k in ("iou_100", "iou_50", "iou_20", "eff_score", "params_m")}
         attrs.update(sampler=sampler, backbone=backbone, run_dir=str(db.parent / f"trial_{i}"))
+        if filled:
+            attrs.update({k: m[k] for k in CONFIG_KEYS})
         study.add_trial(
             optuna.trial.create_trial(
                 params={"model.loss.gamma": gamma}, distributions=dist, value=m["iou_100"], user_attrs=attrs
@@ -176,3 +184,43 @@ def write_study(
             )
         )
     return url
+
+
+def eval_of(train: dict, *, seed: int = 0, legacy: bool = False, **fields) -> dict:
+    """The record ``python -m bev360.eval`` writes for the last checkpoint of the run ``train`` recorded: the same
+    configuration, its training seed as ``train_seed``, its own ``seed``; ``legacy``: as version 1 wrote it (no
+    ``kind``, no ``evaluated_ckpt``)."""
+    run_dir = Path(str(train.get("run_dir") or "run"))
+    record = dict(train, task_name="eval", seed=seed, train_seed=train.get("seed"), stage="test")
+    record.update(iou_100=train["iou_100"] * 0.97, run_dir=str(run_dir.parent / f"eval_{run_dir.name}"))
+    record.update(checkpoint=str(run_dir / "checkpoints" / "last.ckpt"), ckpt_path=str(run_dir / "last.ckpt"))
+    if legacy:
+        record.pop("kind", None)
+    else:
+        record.update(kind="eval", evaluated_ckpt=record["checkpoint"])
+    record.update(fields)
+    return record
+
+
+#: Malformed metrics.json texts that once crashed a report, by what is wrong: (file text, words of the reason).
+MALFORMED = {
+    "nested 10^5 deep": (
+        '{"iou_100": 0.3, "note": ' + "[" * 100_000 + "]" * 100_000 + "}",
+        "nested too deep",
+    ),
+    "lone surrogate in a name": ('{"iou_100": 0.3, "sampler": "dense\\ud800"}', "unpaired surrogate"),
+    "lone surrogate in a key": ('{"iou_100": 0.3, "\\udc80x": 1}', "unpaired surrogate"),
+    "list where a dict belongs": ('{"iou_100": 0.3, "val": [0.3, 0.4]}', "`val` must be an object"),
+    "integer past any float": ('{"iou_100": 1' + "0" * 400 + "}", "`iou_100` must be a finite number"),
+}
+
+
+def write_malformed(root: Path) -> dict[Path, str]:
+    """One run folder per :data:`MALFORMED` case under ``root``; returns file → words its skip reason holds."""
+    out = {}
+    for i, (text, words) in enumerate(MALFORMED.values()):
+        path = Path(root) / "malformed" / str(i) / "metrics.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+        out[path] = words
+    return out

@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from bev360 import report as R
+from bev360.record import RunRecord, write_record
 from bev360.report.__main__ import main
 from helpers import report_fixtures as fx
-from helpers.ci import missing_program, run_test_node
+from helpers.ci import missing_program, require_module, run_test_node
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -36,6 +37,7 @@ def _run(tmp: Path, **fields) -> dict:
         "params_m": 8.4,
         "sampler": "dense",
         "backbone": "r18",
+        "loss": "focal",
     }
     base.update(fields)
     return base
@@ -167,24 +169,24 @@ def test_gamma_table_mean_and_std_over_seeds():
         _run(None, loss="bce", gamma=2.0, seed=0, iou_100=0.28),
     ]
     table = R.gamma_table(runs)
-    assert table.gammas == [0.0, 1.0, 2.0, "bce"]  # BCE's γ is meaningless: its own row
+    assert table.gammas == [0.0, 1.0, 2.0, "loss=bce"]  # another loss: a row of its own, whatever its γ
     (config,) = table.configs
     cell = table.cell(1.0, config, "iou_100")
     assert cell.n == 3
     assert cell.mean == pytest.approx(statistics.fmean([0.30, 0.34, 0.35]))
     assert cell.std == pytest.approx(statistics.stdev([0.30, 0.34, 0.35]))
     assert table.cell(2.0, config, "iou_100").std is None
-    assert table.cell("bce", config, "iou_100").mean == pytest.approx(0.28)
+    assert table.cell("loss=bce", config, "iou_100").mean == pytest.approx(0.28)
     assert table.seeds[(1.0, config)] == [0, 1, 2]
     rows = table.rows()
-    assert [r["γ"] for r in rows] == ["0", "1", "2", "bce"]
+    assert [r["γ"] for r in rows] == ["0", "1", "2", "loss=bce"]
     assert rows[1]["dense · r18 IoU_50"]["mean"] == pytest.approx(statistics.fmean([0.41, 0.45, 0.40]))
     text = table.to_text()
     assert f"{100 * cell.mean:.2f} ± {100 * cell.std:.2f} (n=3)" in text
-    assert [line.split()[0] for line in text.splitlines()[2:]] == ["0", "1", "2", "bce"]
+    assert [line.split()[0] for line in text.splitlines()[2:]] == ["0", "1", "2", "loss=bce"]
 
 
-def test_gamma_table_splits_only_on_fields_that_vary_within_a_model():
+def test_every_field_that_differs_is_named_and_null_is_a_value_of_its_own():
     runs = [
         _run(None, sampler="dense", experiment="paper_dense", stage="val", gamma=1.0),
         _run(None, sampler="coarse_fine", experiment="paper_cf", stage="val", gamma=1.0),
@@ -192,15 +194,19 @@ def test_gamma_table_splits_only_on_fields_that_vary_within_a_model():
         _run(None, sampler="coarse_fine", experiment="paper_cf", stage=None, gamma=1.0, iou_100=0.1),
     ]
     table = R.gamma_table(runs)
-    # The experiment follows the sampler (no split); val and test numbers must never be averaged together.
+    # val and test numbers are never averaged together, nor with a run that did not record its stage.
     assert sorted(table.config_labels.values()) == [
-        "coarse_fine · r18 · ?",
-        "coarse_fine · r18 · test",
-        "coarse_fine · r18 · val",
-        "dense · r18 · val",
+        "coarse_fine · r18 · experiment=paper_cf · stage=?",
+        "coarse_fine · r18 · experiment=paper_cf · stage=test",
+        "coarse_fine · r18 · experiment=paper_cf · stage=val",
+        "dense · r18 · experiment=paper_dense · stage=val",
     ]
+    assert table.fields == ("sampler", "backbone", "experiment", "stage")
     test_cfg = next(c for c, label in table.config_labels.items() if label.endswith("test"))
     assert table.cell(1.0, test_cfg, "iou_100").mean == pytest.approx(0.9)
+    # A field set on no record but one (here a made-up key a newer writer adds) splits and is named too.
+    table = R.gamma_table([_run(None, gamma=1.0, seed=0), _run(None, gamma=1.0, seed=1, neck="AGPNeck")])
+    assert sorted(table.config_labels.values()) == ["dense · r18 · neck=?", "dense · r18 · neck=AGPNeck"]
 
 
 # Student t quantiles t(0.975, n − 1) from a printed table, so the tests do not check scipy against itself.
@@ -265,12 +271,137 @@ def test_efficiency_table_and_best_runs():
         for g, s, iou in ((0.0, 0, 0.30), (1.0, 0, 0.40), (1.0, 1, 0.38), (2.0, 0, 0.35))
     ] + [_run(None, sampler="cf", params_m=8.4, gamma=2.0, seed=0, iou_100=0.33)]
     rows = {r["config"]: r for r in R.efficiency_table(runs)}
-    assert rows["dense · r18"]["best_gamma"] == "1"
-    assert rows["dense · r18"]["iou_100"].mean == pytest.approx(0.39)
-    assert rows["dense · r18"]["eff_score"] == pytest.approx(100 * 0.39 / 42.0)
-    assert rows["cf · r18"]["eff_score"] == pytest.approx(100 * 0.33 / 8.4)
-    assert rows["dense · r18"]["runs"] == 4
+    dense, cf = "dense · r18 · params_m=42", "cf · r18 · params_m=8.4"
+    assert rows[dense]["best_gamma"] == "1"
+    assert rows[dense]["iou_100"].mean == pytest.approx(0.39)
+    assert rows[dense]["eff_score"] == pytest.approx(100 * 0.39 / 42.0)
+    assert rows[cf]["eff_score"] == pytest.approx(100 * 0.33 / 8.4)
+    assert rows[dense]["runs"] == 4
     assert [r["iou_100"] for r in R.best_runs(runs, 3)] == [0.40, 0.38, 0.35]
+
+
+# ----------------------------------------------------------------------------------- comparable runs
+
+
+@pytest.mark.parametrize(
+    ("field", "values", "labels"),
+    [
+        ("params_m", (6.66, 11.82), ("params_m=11.82", "params_m=6.66")),
+        ("image_size", ([64, 128], [320, 640]), ("image_size=320×640", "image_size=64×128")),
+        ("data_fingerprint", ("sha256:aa/48", "sha256:bb/480"), ("data_fingerprint=sha256:aa/48",
+                                                                  "data_fingerprint=sha256:bb/480")),
+        ("epochs", (3, 10), ("epochs=10", "epochs=3")),
+        ("epochs", (None, 10), ("epochs=10", "epochs=?")),  # null on one, set on the other: split too
+    ],
+)  # fmt: skip
+def test_records_that_differ_only_in_one_field_are_different_configurations(tmp_path, field, values, labels):
+    # Seeds 0, 1 of one value and seed 2 of the other: the same model and γ, so only `field` tells them apart.
+    for seed, value in ((0, values[0]), (1, values[0]), (2, values[1])):
+        record = _run(tmp_path, gamma=2.0, seed=seed, **{field: value})
+        write_record(tmp_path / f"s{seed}" / "metrics.json", RunRecord.from_dict(record))
+    runs = R.collect_runs(tmp_path)
+    table = R.gamma_table(runs)
+    assert sorted(table.config_labels.values()) == [f"dense · r18 · {label}" for label in labels]
+    assert sorted(table.seeds.values()) == [[0, 1], [2]]
+    assert sorted(row["runs"] for row in R.efficiency_table(runs)) == [1, 2]
+
+
+def test_an_eval_of_a_checkpoint_is_never_a_seed_of_the_run_that_trained_it(tmp_path):
+    # Trained and tested: headline figures from the test stage, as eval's are.
+    train = [
+        _run(tmp_path, gamma=2.0, seed=s, kind="train", stage="test", run_dir=str(tmp_path / f"t{s}"))
+        for s in (0, 1)
+    ]
+    evals = [fx.eval_of(train[0]), fx.eval_of(train[1], legacy=True)]  # a version-2 eval and a version-1 one
+    table = R.gamma_table(train + evals)
+    assert sorted(table.config_labels.values()) == ["dense · r18 · kind=eval", "dense · r18 · kind=train"]
+    by_label = {label: c for c, label in table.config_labels.items()}
+    # The evals are one group of their own, by the seed that trained each checkpoint (not eval's own seed 0).
+    assert table.seeds[(2.0, by_label["dense · r18 · kind=eval"])] == [0, 1]
+    assert table.seeds[(2.0, by_label["dense · r18 · kind=train"])] == [0, 1]
+    assert table.cell(2.0, by_label["dense · r18 · kind=train"], "iou_100").n == 2
+    # Without the evals the runs are one configuration with nothing to name beyond the model.
+    assert list(R.gamma_table(train).config_labels.values()) == ["dense · r18"]
+
+
+def test_two_records_with_the_same_seed_warn_and_count_once(tmp_path):
+    first = _write(tmp_path / "a" / "metrics.json", _run(tmp_path, gamma=1.0, seed=3, iou_100=0.30))
+    again = _write(tmp_path / "b" / "metrics.json", _run(tmp_path, gamma=1.0, seed=3, iou_100=0.34))
+    other = _write(tmp_path / "c" / "metrics.json", _run(tmp_path, gamma=1.0, seed=4, iou_100=0.40))
+    runs = R.collect_runs(tmp_path)
+    with pytest.warns(R.ReportWarning, match=rf"{re.escape(str(again))}: same configuration and seed 3 as "):
+        table = R.gamma_table(runs)
+    (config,) = table.configs
+    assert table.seeds[(1.0, config)] == [3, 4]
+    assert table.cell(1.0, config, "iou_100").mean == pytest.approx(
+        0.35
+    )  # 0.30 and 0.40: the repeat left out
+    assert [(d["path"], d["kind"]) for d in table.duplicates] == [(str(again), "duplicate")]
+    assert str(first) in table.duplicates[0]["reason"] and str(other) not in table.duplicates[0]["reason"]
+    with pytest.warns(R.ReportWarning, match="counted once"):
+        assert R.efficiency_table(runs)[0]["runs"] == 2
+
+
+def test_a_loss_of_a_new_name_gets_its_own_row(tmp_path):
+    runs = [
+        _run(tmp_path, gamma=2.0, seed=0),
+        _run(tmp_path, loss="dice", gamma=2.0, seed=0, iou_100=0.2),
+        _run(tmp_path, loss="dice", gamma=2.0, seed=1, iou_100=0.4),
+        _run(tmp_path, loss="bce", gamma=0.0, seed=0, iou_100=0.1),
+        _run(tmp_path, loss="tversky", gamma=0.5, seed=0, iou_100=0.5),
+        _run(tmp_path, loss="tversky", gamma=1.5, seed=0, iou_100=0.6),
+    ]
+    table = R.gamma_table(runs)
+    # γ of the focal loss is the axis; any other loss is named, with its γ where its runs differ in it.
+    assert table.gammas == [2.0, "loss=bce", "loss=dice", "loss=tversky γ=0.5", "loss=tversky γ=1.5"]
+    (config,) = table.configs
+    assert table.cell("loss=dice", config, "iou_100").mean == pytest.approx(0.3)
+    assert table.cell(2.0, config, "iou_100").n == 1  # the dice runs at γ = 2 are not in the focal row
+    assert "loss=dice" in table.to_text()
+
+
+def test_a_malformed_record_is_skipped_and_named_and_the_others_reported(tmp_path, capsys):
+    fake = fx.write_runs(tmp_path / "logs", gammas=(1.0,), bad=False, pictures=0)
+    malformed = fx.write_malformed(tmp_path / "logs")
+    issues: list[dict] = []
+    with pytest.warns(R.ReportWarning) as caught:
+        runs = R.collect_runs(tmp_path / "logs", issues)
+    assert sorted(r["source"] for r in runs) == sorted(map(str, fake.valid))
+    assert {i["path"]: i["kind"] for i in issues} == {str(p): "skipped" for p in malformed}
+    for issue in issues:
+        assert malformed[Path(issue["path"])] in issue["reason"], issue
+    assert sorted(str(w.message).split(": ")[0] for w in caught) == sorted(map(str, malformed))
+    # Every message can be written: the page (UTF-8) names each bad file and shows the good runs.
+    page = R.render_html(runs, [], tmp_path / "page.html", issues=issues).read_text(encoding="utf-8")
+    assert all(str(p) in page for p in malformed) and 'data-count="runs">4<' in page
+    assert main([str(tmp_path / "logs"), "--out", str(tmp_path / "cli.html")]) == 0
+    out, err = capsys.readouterr()
+    assert "4 runs, 0 trials, 5 skipped files" in out
+    warned = err.splitlines()
+    assert len(warned) == len(malformed) and all(line.startswith("warning: ") for line in warned)
+
+
+@pytest.mark.parametrize("case", ["missing folder", "only bad records", "empty folder"])
+def test_cli_without_any_readable_record_is_one_error_line_and_exit_2(tmp_path, capsys, case):
+    runs = tmp_path / "logs"
+    if case == "only bad records":
+        fx.write_malformed(runs)
+    elif case == "empty folder":
+        runs.mkdir()
+    with pytest.raises(SystemExit) as exit_:
+        main(
+            [
+                str(runs if case != "missing folder" else tmp_path / "nowhere"),
+                "--out",
+                str(tmp_path / "r.html"),
+            ]
+        )
+    assert exit_.value.code == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("warning: ")]
+    assert len(errors) == 1 and errors[0].startswith("error: "), errors
+    expected = {"missing folder": "nowhere does not exist", "only bad records": "5 files skipped"}
+    assert expected.get(case, "nothing to report") in errors[0]
+    assert not (tmp_path / "r.html").exists()
 
 
 # ---------------------------------------------------------------------------------------------- plots
@@ -465,6 +596,7 @@ def _seeded_study(tmp_path, results_by_gamma, name="seeded"):
             "iou_100_std": statistics.stdev(ious),
             "sampler": "dense",
             "backbone": "r18",
+            "loss": "focal",
             "stage": "val",
         }
         study.add_trial(
@@ -538,7 +670,9 @@ def test_trial_and_its_run_folder_count_once(tmp_path):
     run_dir = tmp_path / "logs" / "trial_0"
     _write(run_dir / "metrics.json", _run(tmp_path, sampler="dense", backbone="resnet101", steps=123))
     # write_study points trial i at <db folder>/trial_<i>, so the study goes next to the run folder.
-    url = fx.write_study(tmp_path / "logs" / "s.db", name="g2", gammas=(0.5,), n_failed=0, n_pruned=0)
+    url = fx.write_study(
+        tmp_path / "logs" / "s.db", name="g2", gammas=(0.5,), n_failed=0, n_pruned=0, filled=False
+    )
     (trial,) = R.collect_trials(url, "g2")
     assert trial["run_dir"] == str(run_dir)
     # The run's own metrics fill the gaps; the trial's user attrs win where both have a value.
@@ -555,7 +689,7 @@ def test_storage_password_comes_from_the_environment_through_oc_env(tmp_path, mo
     assert main(["--storage", templated, "--study", "g", "--out", str(tmp_path / "r.html")]) == 0
     assert "1 trials" in capsys.readouterr().out
     monkeypatch.delenv("H5_STUDY_DIR")
-    with pytest.raises(SystemExit) as exit_:
+    with pytest.raises(SystemExit, match="^2$") as exit_:
         main(["--storage", templated, "--study", "g", "--out", str(tmp_path / "r.html")])
     assert exit_.value.code == 2
     err = capsys.readouterr().err
@@ -694,7 +828,7 @@ def test_values_from_records_are_escaped_in_the_page(tmp_path):
 
 
 def test_templates_ship_in_the_wheel():
-    tomllib = pytest.importorskip("tomllib" if sys.version_info >= (3, 11) else "tomli")
+    tomllib = require_module("tomllib" if sys.version_info >= (3, 11) else "tomli", "pip install tomli")
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     templates = [p.name for p in (resources.files("bev360.report") / "templates").iterdir()]
     assert "page.html.j2" in templates
@@ -725,10 +859,10 @@ def test_cli_writes_the_report(tmp_path, monkeypatch, capsys):
     assert "20 runs, 4 trials, 0 skipped" in capsys.readouterr().out
     page = (tmp_path / "reports" / "index.html").read_text()
     assert "optuna:gamma/trial 0" in page
-    with pytest.raises(SystemExit) as exit_info:
+    with pytest.raises(SystemExit, match="^2$") as exit_info:
         main(["--study", "a", "--study", "b", "--storage", "x.db", "--storage", "y.db", "--storage", "z.db"])
     assert exit_info.value.code == 2
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="^2$"):
         main(["--study", "missing"])
     assert "logs/optuna/missing.db" in capsys.readouterr().err
 

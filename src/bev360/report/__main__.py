@@ -1,15 +1,23 @@
-"""``python -m bev360.report [RUNS_DIR ...] [--study NAME] [--storage URL] [--out FILE]``: write the report page."""
+"""``python -m bev360.report [RUNS_DIR ...] [--study NAME] [--storage URL] [--out FILE]``: write the report page.
+
+Bad input (a runs folder that does not exist, no readable record at all, a storage that cannot be read) is one
+``error: ...`` line on stderr and exit status 2; each skipped file is one ``warning: <file>: <why>`` line.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, NoReturn
 
 import bev360.report
+from bev360.errors import USER_ERROR_EXIT, UserError
 from bev360.report.page import DEFAULT_TITLE, count_trials, render_html
-from bev360.report.records import collect_runs, collect_studies
+from bev360.report.records import ReportWarning, collect_runs, collect_studies, printable, redact
 
 DEFAULT_RUNS_DIR = "logs"
 
@@ -73,12 +81,42 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fail(message: str) -> NoReturn:
+    """End the command on bad input: one ``error:`` line, exit status 2."""
+    print(f"error: {printable(message)}", file=sys.stderr, flush=True)
+    raise SystemExit(USER_ERROR_EXIT)
+
+
+@contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Print each ReportWarning once as ``warning: <message>`` (no source line); other warnings as usual."""
+    shown: set[str] = set()
+    with warnings.catch_warnings():
+        default = warnings.showwarning
+
+        def show(message: Any, category: type[Warning], *args: Any, **kwargs: Any) -> None:
+            if not issubclass(category, ReportWarning):
+                default(message, category, *args, **kwargs)
+            elif str(message) not in shown:  # a table built twice warns twice about the same record
+                shown.add(str(message))
+                print(f"warning: {printable(str(message))}", file=sys.stderr, flush=True)
+
+        warnings.simplefilter("always", ReportWarning)
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: collect runs and trials, write the HTML report, print where it went."""
-    from bev360.study.storage import StorageError  # imports optuna, so not at module level
-
     cli = parser()
     args = cli.parse_args(argv)
+    with _one_line_warnings():
+        return _report(args)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from bev360.study.storage import StorageError  # imports optuna, so not at module level
+
     issues: list[dict] = []
     runs_dirs = args.runs_dirs
     if not runs_dirs:
@@ -95,12 +133,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             t, s = collect_studies(storage, name, issues, timeout=args.storage_timeout)
             trials += t
             studies += s
-    except (FileNotFoundError, KeyError, ValueError, StorageError) as err:
-        cli.error(str(err.args[0]) if isinstance(err, KeyError) else str(err))
+    except (UserError, FileNotFoundError, KeyError, ValueError, StorageError) as err:
+        _fail(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err))
+    skipped = sum(1 for i in issues if i["kind"] == "skipped")
+    if not runs and not trials:
+        where = [f"runs folder {', '.join(map(str, runs_dirs))}"] if runs_dirs else []
+        where += [f"study {name or '(every study)'} in {redact(storage)}" for storage, name in sources]
+        _fail(
+            f"nothing to report: no finished run record in {' or '.join(where)}"
+            + (f" ({skipped} files skipped, named above)" if skipped else "")
+            + "; pass the folder `python -m bev360.train` wrote the runs in (default logs/), or train one first"
+        )
     path = render_html(
         runs, trials, args.out, studies=studies, issues=issues, top_k=args.top_k, title=args.title
     )
-    skipped = sum(1 for i in issues if i["kind"] == "skipped")
     print(f"report: {path} ({len(runs)} runs, {count_trials(trials)} trials, {skipped} skipped files)")
     return 0
 

@@ -9,6 +9,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from bev360.errors import UserError
 from bev360.record import IOU_FIELDS, METRICS_FILE, PARAM_FIELDS, RecordError, RunRecord, read_record
 
 # The efficiency score of the run record, under the name the report has always offered.
@@ -22,8 +23,19 @@ class ReportWarning(UserWarning):
     """A metrics file, trial or picture the report skipped or corrected."""
 
 
+class RunsPathError(UserError, FileNotFoundError):
+    """A runs folder or metrics file given to the report that does not exist."""
+
+
+def printable(text: str) -> str:
+    """``text`` fit to print and to write as UTF-8: unpaired surrogates (a file name that is not UTF-8, a crafted
+    record) escaped as ``\\udcff``, so naming a bad file never fails itself."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def note(issues: list[dict] | None, path: str, reason: str, kind: str = "skipped") -> None:
     """Warn about ``path`` and, when ``issues`` is given, list it there as ``{path, reason, kind}``."""
+    path, reason = printable(str(path)), printable(str(reason))
     warnings.warn(f"{path}: {reason}", ReportWarning, stacklevel=3)
     if issues is not None:
         issues.append({"path": path, "reason": reason, "kind": kind})
@@ -67,14 +79,26 @@ def _resolve_picture(record: dict[str, Any], base: Path | None) -> None:
             d / pic for d in (base, Path(record["run_dir"]) if record.get("run_dir") else None) if d
         ]
         candidates.append(Path(pic))
-    found = next((c for c in candidates if c.is_file()), None)
+    found = next((c for c in candidates if _is_file(c)), None)
     record["bev_picture"] = str(found.resolve()) if found else None
     record["bev_picture_missing"] = None if found else str(pic)
+
+
+def _is_file(path: Path) -> bool:
+    """Whether ``path`` is a file; False for a name the system refuses (too long, a NUL byte in it)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def read_metrics(path: str | Path, issues: list[dict] | None = None) -> dict[str, Any] | None:
     """One run's metrics.json as a validated record, or None (with a ReportWarning and an entry in ``issues``)."""
     path = Path(path)
+    if printable(str(path)) != str(path):
+        # A file name that is not UTF-8 could not be written into the page: the file is named, escaped, instead.
+        note(issues, str(path), "the file name is not UTF-8 text; rename its folder to read it")
+        return None
     try:
         record = _finished(read_record(path), str(path))
     except RecordError as err:
@@ -102,9 +126,9 @@ def collect_runs(paths: str | Path | Iterable[str | Path], issues: list[dict] | 
         elif p.is_file():
             files.append(p)
         else:
-            raise FileNotFoundError(
-                f"runs path {p} does not exist; pass the folder that holds the runs (default `logs/`, where "
-                "`python -m bev360.train` writes) or a metrics.json file"
+            raise RunsPathError(
+                f"runs path {printable(str(p))} does not exist; pass the folder that holds the runs (default "
+                "`logs/`, where `python -m bev360.train` writes) or a metrics.json file"
             )
     seen: set[Path] = set()
     records = []
@@ -209,7 +233,7 @@ def _trial_record(
     where = where or f"optuna:{study}/trial {trial.number}"
     raw: dict[str, Any] = {}
     run_dir = attrs.get("run_dir")
-    if isinstance(run_dir, str) and (Path(run_dir) / METRICS_FILE).is_file():
+    if isinstance(run_dir, str) and _is_file(Path(run_dir) / METRICS_FILE):
         # The run's own record fills in what the trial did not store (sampler, backbone, picture, …). A bad one
         # is passed over: the trial's attributes stand alone, and collect_runs lists the file when it scans it.
         try:

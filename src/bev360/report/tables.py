@@ -1,24 +1,83 @@
 """The report's tables as data: Table II (IoU per range against γ, mean ± std and the 95 % interval over seeds,
 with validation beside test per grid point), Table III (the efficiency score at each configuration's best γ) and
-the best runs. Turning them into HTML is ``page``'s job."""
+the best runs. Turning them into HTML is ``page``'s job.
+
+Which records are seeds of one another: records are averaged only when every field but the seed is equal — the
+per-run outputs (:data:`PER_RUN_FIELDS`: IoUs, wall time, paths, git revision, timestamps, run ids) left aside,
+and null a value of its own, so a field null on some records and set on others splits them. An eval of a
+checkpoint (``kind: eval``, or for older records one that names a ``train_seed``) is never a seed of a training
+run: evals are grouped only with evals of the same configuration, by the seed that trained them. Two records of
+one group with the same seed are one result recorded twice: a ``ReportWarning`` names both and the group counts
+it once. The rows are the loss: the focal-loss γ (the table's axis), or ``loss=<name>`` for any other loss.
+"""
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+import warnings
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from typing import Any
 
-from bev360.report.records import IOU_KEYS, efficiency
+from bev360.record import RunRecord, run_kind
+from bev360.report.records import IOU_KEYS, ReportWarning, efficiency
 
 #: The confidence of the interval each cell gives for the mean over seeds (Student t, n − 1 degrees of freedom).
 CONFIDENCE = 0.95
 #: The record sections shown side by side per grid point (``val`` and ``test`` metrics of ``metrics.json``).
 STAGE_SECTIONS = ("val", "test")
 RANGE_LABELS = {"iou_100": "IoU_100", "iou_50": "IoU_50", "iou_20": "IoU_20"}
-#: Fields that tell configurations apart in the tables; the last three only label a column when they vary.
-CONFIG_FIELDS = ("sampler", "backbone", "experiment", "stage", "compat")
+#: Fields that name a configuration first: sampler and backbone always, the others (and every further field
+#: that tells configurations apart) only where their values differ.
+CONFIG_FIELDS = ("sampler", "backbone", "kind", "experiment", "stage", "compat")
+#: The loss whose γ the rows and the plots' x axis are; any other loss gets rows ``loss=<name>``.
+GAMMA_LOSS = "focal"
+#: The fields a row stands for, left out of the configuration columns.
+ROW_FIELDS = ("loss", "gamma")
+#: The seeds of a run (training, and an eval's own), which tell replicates apart instead of configurations.
+SEED_FIELDS = frozenset({"seed", "train_seed"})
+#: What differs from run to run by nature and never makes two configurations: results, provenance, paths, and
+#: what the report's readers add (where a record came from).
+PER_RUN_FIELDS = frozenset(
+    {
+        "schema_version",
+        "iou_100",
+        "iou_50",
+        "iou_20",
+        "eff_score",
+        "val",
+        "test",
+        "wall_time_s",
+        "git_rev",
+        "task_name",
+        "output_dir",
+        "run_dir",
+        "ckpt_path",
+        "checkpoint",
+        "best_checkpoint",
+        "evaluated_ckpt",
+        "metrics_json",
+        "bev_picture",
+        "bev_picture_missing",
+        "origin",
+        "source",
+        "study",
+        "storage",
+        "trial",
+        "value",
+        "trial_value",
+        "bev360_version",
+        "resumed_from",
+        "timestamp",
+        "hostname",
+    }
+)
+#: Name endings of further per-run keys (paths, timestamps, ids, durations) a newer writer may add.
+PER_RUN_SUFFIXES = ("_path", "_dir", "_ckpt", "_file", "_at", "_id", "_time_s")
+#: The record's fields in schema order: how configuration labels list the fields after ``CONFIG_FIELDS``.
+RECORD_FIELD_ORDER = tuple(f.name for f in fields(RunRecord))
 
 
 @dataclass(frozen=True)
@@ -63,10 +122,64 @@ class Cell:
         return f"{self.percent()} {self.interval_percent()}".rstrip()
 
 
-def _row_key(r: Mapping[str, Any]) -> float | str:
-    if r.get("loss") == "bce":
-        return "bce"  # BCE has no γ; its runs get a row of their own
-    return "?" if r.get("gamma") is None else round(float(r["gamma"]), 6)
+def _canonical(value: Any) -> Any:
+    """``value`` as a comparable, hashable form: floats to 6 significant digits (a parameter count in millions
+    printed two ways is one value), lists and objects as sorted JSON text; None stays None, a value of its own."""
+    if isinstance(value, float) and math.isfinite(value):
+        return float(f"{value:.6g}")
+    if isinstance(value, (list, tuple, dict)):
+        return json.dumps(_plain_json(value), sort_keys=True, separators=(",", ":"), default=str)
+    return value
+
+
+def _plain_json(value: Any) -> Any:
+    if isinstance(value, float) and math.isfinite(value):
+        return float(f"{value:.6g}")
+    if isinstance(value, (list, tuple)):
+        return [_plain_json(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain_json(v) for k, v in value.items()}
+    return value
+
+
+def _per_run(name: str) -> bool:
+    """Whether ``name`` is a per-run output or provenance (never tells configurations apart)."""
+    return name in PER_RUN_FIELDS or name in SEED_FIELDS or name.endswith(PER_RUN_SUFFIXES)
+
+
+def compared_value(r: Mapping[str, Any], name: str) -> Any:
+    """The value of field ``name`` that configurations are compared by (canonical; a missing key is null; the
+    kind inferred for records older than the ``kind`` field)."""
+    return _canonical(run_kind(r) if name == "kind" else r.get(name))
+
+
+def replicate_seed(r: Mapping[str, Any]) -> Any:
+    """The seed that makes a record one replicate of its configuration: the training seed (``train_seed`` for an
+    eval, whose own ``seed`` only seeds the evaluation)."""
+    return r.get("train_seed") if run_kind(r) == "eval" else r.get("seed")
+
+
+def _row_key(r: Mapping[str, Any], gamma_varies: Collection[Any]) -> float | str:
+    """The Table II row of a record: its γ for the focal loss (the table's axis), else ``loss=<name>``, with
+    ``γ=<value>`` where γ takes several values among that loss's records (``gamma_varies``)."""
+    loss, gamma = r.get("loss"), r.get("gamma")
+    if loss == GAMMA_LOSS and gamma is not None:
+        return round(float(gamma), 6)
+    if loss is None and gamma is None:
+        return "?"
+    label = f"loss={'?' if loss is None else loss}"
+    if loss == GAMMA_LOSS or loss is None or loss in gamma_varies:
+        label += f" γ={'?' if gamma is None else format(float(gamma), 'g')}"
+    return label
+
+
+def _row_keys(records: Sequence[Mapping[str, Any]]) -> list[float | str]:
+    """The row of each record (see ``_row_key``)."""
+    gammas: dict[Any, set] = {}
+    for r in records:
+        gammas.setdefault(r.get("loss"), set()).add(_canonical(r.get("gamma")))
+    varies = {loss for loss, values in gammas.items() if len(values) > 1}
+    return [_row_key(r, varies) for r in records]
 
 
 def _row_order(key: float | str) -> tuple:
@@ -74,27 +187,53 @@ def _row_order(key: float | str) -> tuple:
 
 
 def row_label(key: float | str) -> str:
-    """How a Table II row is named: the γ value, ``bce`` or ``?`` (γ not recorded)."""
+    """How a Table II row is named: the focal-loss γ value, ``loss=<name>`` (``γ=`` where it varies), or ``?``."""
     return f"{key:g}" if isinstance(key, float) else key
 
 
+def _candidate_fields(records: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Every field of the records that may tell configurations apart, in label order."""
+    names = {k for r in records for k in r} | {"kind"}
+    names = {n for n in names if isinstance(n, str) and not _per_run(n) and n not in ROW_FIELDS}
+    order = {name: i for i, name in enumerate((*CONFIG_FIELDS, *RECORD_FIELD_ORDER))}
+    return sorted(names, key=lambda n: (order.get(n, len(order)), n))
+
+
 def _shown_fields(records: Sequence[Mapping[str, Any]]) -> tuple[str, ...]:
-    """Sampler, backbone, and each further config field that takes two values within one sampler × backbone."""
-    groups: dict[tuple, list[Mapping[str, Any]]] = {}
-    for r in records:
-        groups.setdefault((r.get("sampler"), r.get("backbone")), []).append(r)
-    # A field that is null on some runs (e.g. trials without `stage`) only splits them where it has two values.
+    """Sampler, backbone, and every further field whose value differs among the records, null included: two
+    records land in one configuration only when everything but the seed, the loss row and per-run outputs is
+    equal, and each field that separates configurations is named in their labels."""
     extra = tuple(
         f
-        for f in CONFIG_FIELDS[2:]
-        if any(len({m.get(f) for m in members if m.get(f) is not None}) > 1 for members in groups.values())
+        for f in _candidate_fields(records)
+        if f not in CONFIG_FIELDS[:2] and len({compared_value(r, f) for r in records}) > 1
     )
     return CONFIG_FIELDS[:2] + extra
 
 
+def _text(value: Any) -> str:
+    """A field's value as a configuration label shows it: ``?`` for null, ``64×128`` for a size."""
+    if value is None:
+        return "?"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, (list, tuple)) and value and all(isinstance(v, int) for v in value):
+        return "×".join(str(v) for v in value)
+    if isinstance(value, (list, tuple, dict)):
+        return json.dumps(_plain_json(value), sort_keys=True, separators=(",", ":"), default=str)
+    return str(value)
+
+
 def config_key(r: Mapping[str, Any], shown: Sequence[str]) -> tuple:
-    """The configuration a record belongs to: its values of the ``shown`` fields, ``?`` where unset."""
-    return tuple(str(r.get(f) or "?") for f in shown)
+    """The configuration a record belongs to: its values of the ``shown`` fields as labels (``sampler`` and
+    ``backbone`` bare, ``?`` where unset; the others as ``name=value``)."""
+    value = {f: run_kind(r) if f == "kind" else r.get(f) for f in shown}
+    return tuple(
+        ("?" if value[f] is None else str(value[f])) if f in CONFIG_FIELDS[:2] else f"{f}={_text(value[f])}"
+        for f in shown
+    )
 
 
 def configs_of(records: Sequence[Mapping[str, Any]]) -> tuple[list[tuple], tuple[str, ...]]:
@@ -104,7 +243,7 @@ def configs_of(records: Sequence[Mapping[str, Any]]) -> tuple[list[tuple], tuple
 
 
 def config_label(config: tuple) -> str:
-    """How a configuration is named in tables, legends and captions: ``dense · resnet101``."""
+    """How a configuration is named in tables, legends and captions: ``dense · resnet101 · kind=eval``."""
     return " · ".join(config)
 
 
@@ -120,6 +259,10 @@ class GammaTable:
     seeds: dict[tuple, list] = field(default_factory=dict)  # (γ row, config) → seeds of the runs
     #: (γ row, config, "val" or "test", iou key) → Cell, from the records' ``val`` / ``test`` sections
     stage_cells: dict[tuple, Cell] = field(default_factory=dict)
+    #: (γ row, config) → the records aggregated there, one per seed (duplicates left out)
+    members: dict[tuple, list[Mapping[str, Any]]] = field(default_factory=dict)
+    #: Records left out as a repeat of one with the same configuration and seed: ``{path, reason, kind}``
+    duplicates: list[dict[str, str]] = field(default_factory=list)
 
     def cell(self, gamma: float | str, config: tuple, key: str) -> Cell | None:
         """The aggregate for one γ row, configuration and range, or None when no run has it."""
@@ -209,20 +352,52 @@ class GammaTable:
         return self.to_html()
 
 
-def gamma_table(runs: Sequence[Mapping[str, Any]]) -> GammaTable:
-    """Aggregate runs into Table II: rows γ (then ``bce``, ``?``), columns configuration × IoU range."""
-    configs, shown = configs_of(runs)
+def _source(r: Mapping[str, Any]) -> str:
+    return str(r.get("source") or r.get("run_dir") or "a record")
+
+
+def _grouped(
+    runs: Sequence[Mapping[str, Any]], shown: Sequence[str]
+) -> tuple[dict[tuple, list[Mapping[str, Any]]], list[dict[str, str]]]:
+    """Records by (row, configuration), one per seed: a repeat of a seed is left out, warned about and listed."""
     groups: dict[tuple, list[Mapping[str, Any]]] = {}
-    for r in runs:
-        groups.setdefault((_row_key(r), config_key(r, shown)), []).append(r)
+    seen: dict[tuple, Mapping[str, Any]] = {}
+    duplicates: list[dict[str, str]] = []
+    for r, row in zip(runs, _row_keys(runs)):
+        point = (row, config_key(r, shown))
+        seed = replicate_seed(r)
+        first = seen.get((point, seed)) if seed is not None else None
+        if first is not None:
+            reason = (
+                f"same configuration and seed {seed} as {_source(first)}: one result recorded twice (a rerun, "
+                "or an eval of the same checkpoint), counted once"
+            )
+            warnings.warn(f"{_source(r)}: {reason}", ReportWarning, stacklevel=3)
+            duplicates.append({"path": _source(r), "reason": reason, "kind": "duplicate"})
+            continue
+        if seed is not None:
+            seen[(point, seed)] = r
+        groups.setdefault(point, []).append(r)
+    return groups, duplicates
+
+
+def gamma_table(runs: Sequence[Mapping[str, Any]]) -> GammaTable:
+    """Aggregate runs into Table II: rows γ (then ``loss=<name>``, ``?``), columns configuration × IoU range.
+
+    Only records equal in everything but the seed share a cell (module docstring); a repeated seed counts once.
+    """
+    configs, shown = configs_of(runs)
+    groups, duplicates = _grouped(runs, shown)
     table = GammaTable(
         configs=configs,
         config_labels={c: config_label(c) for c in configs},
         gammas=sorted({g for g, _ in groups}, key=_row_order),
         fields=shown,
+        duplicates=duplicates,
     )
     for (g, c), members in groups.items():
-        table.seeds[(g, c)] = [m.get("seed") for m in members]
+        table.members[(g, c)] = members
+        table.seeds[(g, c)] = [replicate_seed(m) for m in members]
         for k in IOU_KEYS:
             values = [m[k] for m in members if m.get(k) is not None]
             if values:
@@ -236,12 +411,18 @@ def gamma_table(runs: Sequence[Mapping[str, Any]]) -> GammaTable:
     return table
 
 
-def efficiency_table(runs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's Table III: per configuration its parameters, best γ row by mean IoU_100, and efficiency score."""
-    table = gamma_table(runs)
+def efficiency_table(
+    runs: Sequence[Mapping[str, Any]], table: GammaTable | None = None
+) -> list[dict[str, Any]]:
+    """The paper's Table III: per configuration its parameters, best γ row by mean IoU_100, and efficiency score.
+
+    ``table`` is ``gamma_table(runs)`` when already built. A configuration's records share ``params_m`` (it is a
+    field that tells configurations apart); ``runs`` counts its records, a repeated seed once.
+    """
+    table = gamma_table(runs) if table is None else table
     out = []
     for c in table.configs:
-        members = [r for r in runs if config_key(r, table.fields) == c]
+        members = [m for (g, config), group in table.members.items() if config == c for m in group]
         params = [r["params_m"] for r in members if r.get("params_m") is not None]
         candidates = [(cell.mean, g, cell) for g in table.gammas if (cell := table.cell(g, c, "iou_100"))]
         if not candidates:
