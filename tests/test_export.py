@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -381,3 +384,60 @@ def test_hf_push_without_a_token_is_refused_before_writing(
     with pytest.raises(ExportError, match=r"no Hugging Face token was found: .*HF_TOKEN.*`hf auth login`"):
         export_model(load_model(dense_ckpt), "hf", out, ExportOptions(repo_id="someone/bev360-tiny"))
     assert not out.exists() and FakeHfApi.calls == []
+
+
+@pytest.fixture
+def read_only_dir(tmp_path: Path) -> Iterator[Path]:
+    """A folder this process cannot write into: mode 0555, and immutable (``chattr +i``) when running as root,
+    whom permissions do not stop. Skips where neither makes it read-only."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    immutable = (
+        os.geteuid() == 0
+        and shutil.which("chattr") is not None
+        and subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0
+    )
+    try:
+        try:
+            (folder / "probe").touch()
+        except OSError:
+            pass
+        else:
+            (folder / "probe").unlink()
+            pytest.skip("this filesystem lets this user write into a 0555 folder and has no chattr +i")
+        yield folder
+    finally:
+        if immutable:
+            subprocess.run(["chattr", "-i", str(folder)], check=True)
+        folder.chmod(0o755)
+
+
+def test_export_into_a_read_only_folder_is_one_line_naming_out(
+    dense_ckpt: Path,
+    read_only_dir: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    loaded = load_model(dense_ckpt)
+    out = read_only_dir / "model.onnx"
+    where = re.escape(str(read_only_dir))
+    with pytest.raises(
+        ExportError, match=rf"^out={where}/model\.onnx: cannot write into {where} \(.+\); pass"
+    ):
+        export_model(loaded, "onnx", out)
+    # An existing hf folder that is read-only itself, in a writable folder.
+    with pytest.raises(ExportError, match=rf"^out={where}: cannot write into {where} "):
+        export_model(loaded, "hf", read_only_dir)
+    blocker = read_only_dir.parent / "model.onnx"
+    blocker.write_text("x")
+    with pytest.raises(ExportError, match=r"model\.onnx is a file, so nothing can be written under it"):
+        export_model(loaded, "onnx", blocker / "m.onnx")
+    monkeypatch.chdir(read_only_dir.parent)
+    with pytest.raises(SystemExit, match="^2$"):
+        run_cli(monkeypatch, f"ckpt_path={dense_ckpt}", "format=onnx", f"out={out}")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.match(
+        rf"^error: (ExportError: )?out={where}/model\.onnx: cannot write", err[0]
+    ), err
+    assert list(read_only_dir.iterdir()) == []  # no hidden temporary file either

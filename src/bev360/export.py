@@ -41,6 +41,7 @@ import json
 import logging
 import os
 import shutil
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -405,6 +406,7 @@ def export_model(
     elif out.is_dir():
         raise ExportError(f"out={out} is a folder; format={fmt} writes one file (e.g. out=model.onnx)")
     token = _hub_token() if opts.repo_id else None  # before anything is written
+    _check_writable(out)
     frames, frames_from = parity_frames(loaded, opts.frames)
 
     new_dirs = [d for d in (out.parent, *out.parent.parents) if not d.exists()]  # removed again on failure
@@ -502,6 +504,28 @@ def _move_into_place(tmp: Path, out: Path) -> None:
 
 
 def _remove(path: Path) -> None:
+def _check_writable(out: Path) -> None:
+    """Refuse an ``out`` whose folder (or, an existing hf folder, itself) cannot take new files, naming ``out``:
+    the write would otherwise fail late, on a hidden temporary name. Probed with a real file, as permissions
+    alone do not tell (a read-only mount, an immutable folder, root)."""
+    # Where the first new folder or file goes.
+    parent = next((p for p in out.parents if p.exists()), Path("."))
+    if not parent.is_dir():
+        raise ExportError(
+            f"out={out}: {parent} is a file, so nothing can be written under it; pass another out"
+        )
+    for folder in (parent, out) if out.is_dir() else (parent,):
+        try:
+            fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=folder)
+        except OSError as err:
+            raise ExportError(
+                f"out={out}: cannot write into {folder} ({err.strerror or err}); pass an out in a folder you can "
+                "write to"
+            ) from None
+        os.close(fd)
+        os.unlink(probe)
+
+
     if path.is_dir():
         shutil.rmtree(path, ignore_errors=True)
     else:
