@@ -123,8 +123,11 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     # The label of the run that trained the weights: eval.yaml's own `compat` builds nothing when a config is stored.
     compat_name = (stored.get("compat") or {}).get("name") if stored else OmegaConf.select(cfg, "compat.name")
     output_dir = str(cfg.paths.output_dir)
+    # The size the network saw: data.image_size, or the camera's frame size when that is null (native frames).
+    image_size = plain(run_cfg.data.get("image_size") or OmegaConf.select(run_cfg, "camera.image_size"))
     record = RunRecord(
         task_name=cfg.get("task_name"),
+        kind="eval",
         stage="test",
         iou_100=test.get("test/iou_100"),
         iou_50=test.get("test/iou_50"),
@@ -140,15 +143,15 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
         steps=int(checkpoint.get("global_step", 0)),
         epochs=int(checkpoint.get("epoch", 0)),
         precision=str(trainer.precision),
-        image_size=plain(run_cfg.data.get("image_size")),
+        image_size=image_size,
         batch_size=run_cfg.data.get("batch_size"),
-        data_root=str(run_cfg.data.get("root")),
         wall_time_s=round(time.perf_counter() - start, 2),
         git_rev=git_revision(Path(__file__).resolve().parent),
         output_dir=output_dir,
         run_dir=output_dir,
         checkpoint=str(ckpt_path),
         ckpt_path=str(ckpt_path),
+        evaluated_ckpt=str(Path(ckpt_path).resolve()),
         bev_picture=None,
         metrics_json=str(Path(output_dir) / METRICS_FILE),
     )

@@ -170,10 +170,15 @@ def publish_wandb_summary(loggers: list, record: RunRecord) -> None:
 
 
 def split_fields(datamodule: Any) -> dict[str, Any]:
-    """The run record's ``split_frames`` and ``val_source`` from a data module that has them (ours), else none."""
+    """The run record's data fields from a data module that has them (ours), else none: ``split_frames``,
+    ``val_source``, ``data_root`` (resolved) and ``data_fingerprint`` (split file digest and frame count)."""
     if not hasattr(datamodule, "split_frames"):
         return {}
-    return {"split_frames": datamodule.split_frames(), "val_source": datamodule.val_source}
+    fields = {"split_frames": datamodule.split_frames(), "val_source": datamodule.val_source}
+    if hasattr(datamodule, "data_fingerprint"):
+        fields["data_root"] = str(Path(datamodule.root).expanduser().resolve())
+        fields["data_fingerprint"] = datamodule.data_fingerprint()
+    return fields
 
 
 def run_summary(
@@ -205,6 +210,7 @@ def run_summary(
     output_dir = str(cfg.paths.output_dir)
     return RunRecord(
         task_name=cfg.get("task_name"),
+        kind="train",
         experiment=choices.get("experiment"),
         stage=stage,
         iou_100=headline["iou_100"],
@@ -220,7 +226,8 @@ def run_summary(
         steps=int(trainer.global_step),
         epochs=int(trainer.current_epoch),
         precision=str(trainer.precision),
-        image_size=plain(cfg.data.get("image_size")),
+        # the size the network saw: data.image_size, or the camera's frame size when that is null (native frames)
+        image_size=plain(cfg.data.get("image_size")) or plain(OmegaConf.select(cfg, "camera.image_size")),
         batch_size=cfg.data.get("batch_size"),
         wall_time_s=round(wall_time_s, 2),
         git_rev=git_revision(Path(__file__).resolve().parent),
