@@ -119,4 +119,26 @@ def test_cli_composes_train_config_and_writes_json(tmp_path: Path, capsys) -> No
     assert res["grid"] == [40, 40] and res["lattice"] == [20, 20] and res["image_size"] == [32, 64]
     assert res["params"] == sum(res["params_parts"].values())
     assert res["gmacs"] > 0
+    assert {"cpu", "git_rev", "date"} <= res.keys()  # every bench JSON names its CPU, commit and date
     assert "GMACs" in capsys.readouterr().out
+
+
+def test_bench_json_records_the_cpu_commit_and_date(monkeypatch, tmp_path: Path) -> None:
+    import re
+    import subprocess
+
+    from bev360 import bench as bench_module
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse avx2 avx512f\n")
+    real_path = bench_module.Path
+    monkeypatch.setattr(
+        bench_module,
+        "Path",
+        lambda p, *a: real_path(cpuinfo) if str(p) == "/proc/cpuinfo" else real_path(p, *a),
+    )
+    record = bench_module.provenance()
+    assert record["cpu"] == "Test CPU 9000, avx512f"
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", record["date"])
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert record["git_rev"] is None or record["git_rev"].removesuffix("-dirty") == head

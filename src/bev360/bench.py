@@ -36,10 +36,12 @@ from omegaconf import DictConfig
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from bev360.cli import hydra_command
 from bev360.config import CONFIG_DIR, check_config
 from bev360.geometry import BEVGrid, DualFisheyeCamera
 from bev360.metrics import count_parameters
 from bev360.models.net import BEVNet, build_net
+from bev360.runs import user_errors
 
 PRECISIONS = ("fp32", "bf16")
 RUNTIMES = ("torch", "onnxruntime")
@@ -401,7 +403,41 @@ def bench_from_config(cfg: Any) -> dict[str, Any]:
     sampler_target = str(cfg.model.sampler.get("_target_", ""))
     result["sampler"] = sampler_target.rsplit(".", 1)[-1]
     result["compat"] = cfg.get("compat", {}).get("name") if cfg.get("compat") is not None else None
+    result.update(provenance())
     return result
+
+
+def cpu_model() -> str:
+    """The CPU's model name and its widest vector extension (``AMD EPYC, avx2``), from /proc/cpuinfo where there is one."""
+    import platform
+
+    name: str = platform.processor() or platform.machine()
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    widest = next((f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2") if f in flags), None)
+    return f"{name}, {widest}" if widest else name
+
+
+def provenance() -> dict[str, Any]:
+    """Where a figure comes from: CPU model, commit and UTC date, recorded in every bench JSON file."""
+    from datetime import datetime, timezone
+
+    from bev360.runs import git_revision
+
+    return {
+        "cpu": cpu_model(),
+        "git_rev": git_revision(Path(__file__).resolve().parent),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
 
 
 def _config_image_size(cfg: Any, camera: DualFisheyeCamera) -> list[int]:
@@ -467,9 +503,10 @@ def bench(cfg: Any) -> dict[str, Any]:
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="bench")
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point: ``python -m bev360.bench experiment=NAME bench.*=...``."""
-    bench(cfg)
+    """Hydra entry point: ``python -m bev360.bench experiment=NAME bench.*=...``; bad input is one line, exit 2."""
+    with user_errors():
+        bench(cfg)
 
 
 if __name__ == "__main__":
-    main()
+    hydra_command(main, "bench")
