@@ -285,6 +285,29 @@ def test_orphaned_journal_trial_whose_pid_lives_on_is_reclaimed_and_rerun(tmp_pa
     assert f"queued again as trial {retry.number}" in trial_rows(load(tmp_path, storage=storage))[0]["error"]
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")  # the test asks, as a worker does
+def test_a_journal_trial_whose_worker_left_no_lease_is_reclaimed_and_rerun(tmp_path):
+    storage = f"journal:{tmp_path}/study.journal"
+    study = optuna.create_study(study_name="s", storage=open_storage(storage), direction="maximize")
+    study.enqueue_trial({"model.loss.gamma": 0.0})
+    orphan = study.ask()  # its worker died between asking for it and recording its lease
+    orphan.suggest_float("model.loss.gamma", 0.0, 5.0)
+    # n_trials=1: the orphan alone made the sweep run nothing and exit 0. Reclaimed at once or after the
+    # 1 s grace (the sweep waits for it), the outcome is the same.
+    proc = run_study(
+        tmp_path, "hydra.sweeper.n_trials=1", "hydra.sweeper.enqueue=[]", "hydra.sweeper.grace_period=1",
+        *NO_PRUNING, storage=storage,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    trials = load(tmp_path, storage=storage).trials
+    assert trials[orphan.number].state == TrialState.FAIL
+    assert "left no lease" in trials[orphan.number].user_attrs["error"]
+    (retry,) = finished(load(tmp_path, storage=storage))
+    assert retry.system_attrs["failed_trial"] == orphan.number and retry.params == {"model.loss.gamma": 0.0}
+    assert retry.value == pytest.approx(objective(0.0))
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+
+
 def test_bad_override_fails_before_any_trial(tmp_path):
     proc = run_study(tmp_path, "hydra.sweeper.n_trials=2", "no_such_group=oops")
     assert proc.returncode != 0 and "no_such_group" in proc.stderr

@@ -19,6 +19,7 @@ from bev360.study import (
     open_storage,
     reclaim_orphaned_trials,
     requeue_callback,
+    tracked_running_trials,
     worker_tag,
 )
 
@@ -90,3 +91,23 @@ def test_a_worker_holds_its_lease_until_released_and_a_retry_limit_holds(tmp_pat
     running_trial(study, 1.0, tmp_path / "free.lock", os.getpid())
     assert reclaim_orphaned_trials(study, requeue_callback(0)) == [0]  # max_retry=0: failed, not queued
     assert [t.state for t in study.get_trials()] == [TrialState.FAIL]
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")  # the test asks, as a worker does
+def test_a_running_trial_whose_worker_left_no_lease_is_reclaimed_after_the_grace_period(tmp_path):
+    url = f"journal:{tmp_path}/s.journal"
+    study = optuna.create_study(study_name="s", storage=open_storage(url))
+    study.enqueue_trial({"g": 2.0})
+    orphan = study.ask()  # its worker died before it recorded its lease: no lease, no heartbeat
+    orphan.suggest_float("g", 0.0, 5.0)
+    study = optuna.load_study(study_name="s", storage=open_storage(url))  # as the next sweep reads the file
+    assert [t.number for t in tracked_running_trials(study)] == [orphan.number]  # a sweep waits for it
+    # Within the grace period its worker may yet record its lease.
+    assert reclaim_orphaned_trials(study, requeue_callback(3), grace_period=3600) == []
+    assert [t.state for t in study.get_trials()] == [TrialState.RUNNING]
+    assert reclaim_orphaned_trials(study, requeue_callback(3), grace_period=0) == [orphan.number]
+    trials = study.get_trials()
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.WAITING]
+    assert "left no lease within the 0 s grace period" in trials[0].user_attrs["error"]
+    assert trials[1].params == {"g": 2.0} and trials[1].system_attrs["failed_trial"] == orphan.number
+    assert reclaim_orphaned_trials(study, requeue_callback(3), grace_period=0) == []  # once only

@@ -4,6 +4,7 @@ the trial table."""
 from __future__ import annotations
 
 import copy
+import datetime
 import fcntl
 import os
 import socket
@@ -19,7 +20,7 @@ import optuna
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
-from bev360.study.storage import display_url
+from bev360.study.storage import DEFAULT_GRACE_S, display_url
 
 #: States that count towards ``n_trials``.
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
@@ -176,48 +177,60 @@ def requeue_callback(max_retry: int) -> RequeueTrial:
 
 
 def reclaim_orphaned_trials(
-    study: optuna.Study, requeue: Callable[[optuna.Study, FrozenTrial], None]
+    study: optuna.Study,
+    requeue: Callable[[optuna.Study, FrozenTrial], None],
+    grace_period: float = DEFAULT_GRACE_S,
 ) -> list[int]:
-    """Fail, and hand to ``requeue``, the RUNNING trials of this host whose worker's lease nobody holds.
+    """Fail, and hand to ``requeue``, the RUNNING trials whose worker is gone; returns their numbers.
 
-    Returns their numbers. Trials without a lease file (a database server's) are left to heartbeats
+    Gone: on this host, the worker's lease file is held by nobody; anywhere, the trial has no lease at all and
+    started more than ``grace_period`` seconds ago (its worker died between asking for the trial and recording
+    its lease, the first thing a worker does, or the trial was asked for outside a sweep). No lease means no
+    heartbeat either, so nothing else would ever end it: on a journal file the sweep would count it as running
+    for good and run nothing. Trials with a lease but no lease file (a database server's) are left to heartbeats
     (``optuna.storages.fail_stale_trials``).
     """
     host = socket.gethostname()
+    now = datetime.datetime.now()  # Optuna stamps trials with the local naive time
     reclaimed = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         lease = trial.system_attrs.get(LEASE_ATTR)
-        if not isinstance(lease, dict) or not lease.get("file") or lease.get("host") != host:
+        if lease is None:
+            started = trial.datetime_start
+            if started is not None and (now - started).total_seconds() <= grace_period:
+                continue  # its worker may be about to record its lease
+            why = f"its worker left no lease within the {grace_period:g} s grace period"
+        elif not isinstance(lease, dict) or not lease.get("file") or lease.get("host") != host:
             continue
-        if lease_is_held(lease["file"]):
+        elif lease_is_held(lease["file"]):
             continue
+        else:
+            why = f"worker {lease.get('worker')} died (its lease {lease['file']} is free)"
         # Study has no public handle on its storage; optuna-integration's callbacks use `_storage` the same way.
         storage = study._storage
         try:
-            storage.set_trial_user_attr(
-                trial._trial_id,
-                "error",
-                f"worker {lease.get('worker')} died (its lease {lease['file']} is free)",
-            )
+            storage.set_trial_user_attr(trial._trial_id, "error", why)
             if not storage.set_trial_state_values(trial._trial_id, TrialState.FAIL):
                 continue
         except optuna.exceptions.UpdateFinishedTrialError:
-            continue  # another worker of this host got there first, or the trial just finished
-        Path(lease["file"]).unlink(missing_ok=True)
+            continue  # another worker got there first, or the trial just finished
+        if isinstance(lease, dict) and lease.get("file"):
+            Path(lease["file"]).unlink(missing_ok=True)
         requeue(study, copy.deepcopy(storage.get_trial(trial._trial_id)))
         reclaimed.append(trial.number)
     return reclaimed
 
 
 def tracked_running_trials(study: optuna.Study) -> list[FrozenTrial]:
-    """RUNNING trials whose worker's death would be noticed: a lease file, or heartbeats on a database."""
+    """RUNNING trials whose worker's death would be noticed: a lease file, heartbeats on a database, or no lease at
+    all (``reclaim_orphaned_trials`` takes it back once the grace period is over), so a sweep waits for them."""
     heartbeats = isinstance(study._storage, optuna.storages.RDBStorage) and bool(
         study._storage.get_heartbeat_interval()
     )
     out = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         lease = trial.system_attrs.get(LEASE_ATTR)
-        if isinstance(lease, dict) and (lease.get("file") or heartbeats):
+        if lease is None or (isinstance(lease, dict) and (lease.get("file") or heartbeats)):
             out.append(trial)
     return out
 

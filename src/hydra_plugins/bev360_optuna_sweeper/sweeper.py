@@ -300,9 +300,10 @@ class OptunaSweeper(Sweeper):
         requeue = requeue_callback(self.max_retry)
         start, failures, waiting = time.monotonic(), 0, False
         while True:
-            for number in reclaim_orphaned_trials(study, requeue):
+            for number in reclaim_orphaned_trials(study, requeue, self.grace_period):
                 log.warning(
-                    f"trial {number}: its worker died (lease free); queued again with the same parameters"
+                    f"trial {number}: its worker died (lease free, or none left); queued again with the same "
+                    "parameters"
                 )
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
