@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import pytest
@@ -14,9 +15,9 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf, open_dict
 
 from bev360 import registry
-from bev360.config import CONFIG_DIR
+from bev360.config import CONFIG_DIR, ConfigTypeError
 from bev360.lit_module import CONFIG_KEY
-from bev360.registry import UnregisteredTargetError, check_targets
+from bev360.registry import SCHEMA_KEY, VERSION_KEY, UnregisteredTargetError, check_targets
 from helpers.ci import marker_node
 from helpers.config import TRAINED_RUN_OVERRIDES, compose_config
 
@@ -64,13 +65,90 @@ def test_check_targets_refuses_and_names_each_key(target: str) -> None:
             "ranges_m": [100, {"extra": [{"_target_": target}]}],
         }
     }
-    with pytest.raises(UnregisteredTargetError) as err:
+    with pytest.raises(UnregisteredTargetError, match="2 `_target_` not registered") as err:
         check_targets(OmegaConf.create(cfg) if "$" not in target else cfg, source="checkpoint x.ckpt")
     msg = str(err.value)
     assert msg.startswith("checkpoint x.ckpt: 2 `_target_` not registered")
     assert f"model.loss._target_ = {target!r}" in msg
     assert f"model.ranges_m[1].extra[0]._target_ = {target!r}" in msg
     assert "bev360.registry.register(" in msg and "bev360.lit_module" not in msg
+
+
+def test_check_targets_refuses_in_one_line() -> None:
+    cfg = {"a": {"_target_": "os.system"}, "b": [{"_target_": "builtins.exec"}]}
+    with pytest.raises(UnregisteredTargetError, match="2 `_target_` not registered") as err:
+        check_targets(cfg, source="x.json")
+    assert "\n" not in str(err.value)
+    assert "a._target_ = 'os.system'; b[0]._target_ = 'builtins.exec'" in str(err.value)
+
+
+def test_errors_of_files_are_user_errors_keeping_their_old_bases() -> None:
+    from bev360.errors import UserError
+    from bev360.models.hub import PretrainedFormatError
+    from bev360.runs import CheckpointReadError
+
+    for cls, old in (
+        (UnregisteredTargetError, ValueError),
+        (PretrainedFormatError, ValueError),
+        (CheckpointReadError, RuntimeError),
+        (registry.StoredConfigError, ValueError),
+        (registry.StoredConfigShapeError, TypeError),
+        (registry.StoredConfigTypeError, ConfigTypeError),
+    ):
+        assert issubclass(cls, UserError) and issubclass(cls, old), cls
+
+
+def _stored(**model: Any) -> dict[str, Any]:
+    return {"model": {"_target_": "bev360.losses.BEVLoss", **model}, "seed": 0}
+
+
+@pytest.mark.parametrize(
+    ("config", "match"),
+    [
+        (_stored(gamma="${oc.env:HOME}"), r"x\.ckpt \(stored config `cfg`\): `model\.gamma` holds an OmegaConf"),
+        (_stored(gamma="\\${escaped}"), r"`model\.gamma` holds an OmegaConf interpolation"),
+        ({"a": [1, {"b": ["ok", "${x}"]}]}, r"`a\[1\]\.b\[1\]` holds an OmegaConf interpolation"),
+        ({"a": torch.zeros(1)}, r"`a` holds a Tensor, not config data"),
+        ({"a": {3.5: 1}}, r"`a` has a key of type float"),
+        ({VERSION_KEY: "99.0.0"}, rf"x\.ckpt: `{VERSION_KEY}` is 99\.0\.0: written by a newer bev360"),
+        ({VERSION_KEY: "next"}, rf"`{VERSION_KEY}` is 'next', not a bev360 release"),
+        ({SCHEMA_KEY: True}, rf"`{SCHEMA_KEY}` is <bool> True, not a run-record schema version"),
+        ({SCHEMA_KEY: -1}, rf"`{SCHEMA_KEY}` is <int> -1, not a run-record schema version"),
+    ],
+    ids=["interpolation", "escaped", "in-a-list", "tensor", "float-key", "newer", "not-a-version", "bool-schema",
+         "negative-schema"],
+)  # fmt: skip
+def test_check_stored_config_refuses_what_is_not_plain_data_of_this_bev360(config: Any, match: str) -> None:
+    with pytest.raises(registry.StoredConfigError, match=match) as err:
+        registry.check_stored_config(config, file="x.ckpt", key="cfg")
+    assert "\n" not in str(err.value)
+
+
+def test_check_stored_config_refuses_a_non_mapping_and_absurd_nesting() -> None:
+    with pytest.raises(
+        registry.StoredConfigShapeError, match="x.ckpt: `cfg` is a list, not the config mapping"
+    ):
+        registry.check_stored_config([{"_target_": "os.system"}], file="x.ckpt", key="cfg")
+    deep: dict[str, Any] = {}
+    node = deep
+    for _ in range(registry.MAX_STORED_DEPTH + 1):
+        node["a"] = {}
+        node = node["a"]
+    with pytest.raises(registry.StoredConfigError, match="nested deeper than"):
+        registry.check_stored_config(deep, file="x.json")
+
+
+def test_check_stored_config_passes_plain_data_and_types_only_what_is_built() -> None:
+    config = {**_stored(gamma=2.0), "grid": {"_target_": "bev360.geometry.BEVGrid", "foo": 1}}
+    config["tags"] = ["a", 1, None, True, {"b": 2.5, 3: "int keys are data too"}]
+    assert registry.check_stored_config(config, file="x.ckpt", build=("model",)) is config
+    with pytest.raises(registry.StoredConfigTypeError, match=r"x\.ckpt: .*grid\.foo: not a parameter of"):
+        registry.check_stored_config(config, file="x.ckpt")
+    config["model"]["gamma"] = "two"
+    with pytest.raises(registry.StoredConfigTypeError, match=r"model\.gamma: expected float, got str 'two'"):
+        registry.check_stored_config(config, file="x.ckpt", build=("model",))
+    with pytest.raises(UnregisteredTargetError, match=r"model\._target_ = 'os\.system'"):
+        registry.check_stored_config({"model": {"_target_": "os.system"}}, file="x.ckpt", build=())
 
 
 def test_resolve_refuses_an_unregistered_target_without_importing_it() -> None:
@@ -158,10 +236,11 @@ def test_an_unknown_target_in_a_composed_config_is_refused_before_any_work(
     assert not (tmp_path / "run" / "csv").exists() and not (tmp_path / "run" / "checkpoints").exists()
 
 
-def test_resume_never_instantiates_the_checkpoint_config(
+def test_resume_refuses_a_crafted_checkpoint_config_and_builds_nothing_of_it(
     trained_run, tiny_dataset: Path, tmp_path: Path
 ) -> None:
-    """``ckpt_path=`` in train restores state dicts only: a crafted stored config is never built."""
+    """``ckpt_path=`` in train restores state dicts only, and refuses a crafted stored config before the restored
+    run could carry it into its own checkpoints: nothing in it is built, nothing is trained or written."""
     from bev360.train import train
 
     ckpt = torch.load(trained_run["summary"]["checkpoint"], map_location="cpu", weights_only=True)
@@ -179,17 +258,15 @@ def test_resume_never_instantiates_the_checkpoint_config(
     }
     crafted = tmp_path / "crafted.ckpt"
     torch.save(ckpt, crafted)
-    steps = int(ckpt["global_step"])
 
-    # the same 1-epoch run resumed: Lightning restores every state (weights, loops, callbacks) and stops
     overrides = [*TRAINED_RUN_OVERRIDES, f"ckpt_path={crafted}", "test=false"]
     try:
         cfg = compose_config("train", overrides, tiny_dataset, tmp_path / "run", tmp_path / "logs")
-        metrics, objects = train(cfg)
+        with pytest.raises(
+            UnregisteredTargetError, match=r"crafted\.ckpt.*3 `_target_`.*model\.loss\._target_"
+        ):
+            train(cfg)
     finally:
         GlobalHydra.instance().clear()
-    # restored, not trained afresh: a fresh run would have taken 3 steps of its own from new weights
-    assert objects["trainer"].global_step == steps
-    weights = objects["model"].state_dict()
-    assert all(torch.equal(weights[k], v) for k, v in ckpt["state_dict"].items())
     assert not any(m.exists() for m in markers.values())
+    assert not list((tmp_path / "run").rglob("*.ckpt"))

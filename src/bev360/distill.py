@@ -8,7 +8,8 @@
   adapter, and its logits at a temperature).
 
 The teacher is a file, so it is data: its checkpoint is read with ``torch.load(weights_only=True)``, its stored
-config must name registered targets only (``bev360.registry.check_targets``), must be a ``LidarTeacherModule``'s,
+config must be plain data naming registered targets only (``bev360.registry.check_stored_config``: no
+interpolation, no newer bev360, values that fit), must be a ``LidarTeacherModule``'s,
 and only its ``model.lidar_net`` node is built, its ``net.*`` weights loaded strictly. It is read when fitting
 starts (``setup("fit")``), never to validate, test, predict or export, and it is held outside the module's
 submodules: it is in no ``state_dict`` (so in no student checkpoint), no optimizer, no parameter count, and the
@@ -110,6 +111,8 @@ def load_teacher(path: str | Path, grid: BEVGrid) -> tuple[LidarBEVNet, dict[str
     Raises:
         FileNotFoundError: no file at ``path``.
         bev360.registry.UnregisteredTargetError: the stored config names an unregistered ``_target_``.
+        bev360.registry.StoredConfigError: the stored config holds an interpolation, was written by a newer
+            bev360, or does not fit what is built (``StoredConfigTypeError``).
         ValueError: not a LiDAR teacher's checkpoint, or a teacher on another grid than the student's.
         RuntimeError: the file does not load, or its weights do not fit its config.
     """
@@ -128,6 +131,7 @@ def load_teacher(path: str | Path, grid: BEVGrid) -> tuple[LidarBEVNet, dict[str
         path,
         what="teacher checkpoint",
         fix="pass model.teacher_ckpt= a checkpoint of `python -m bev360.train experiment=lidar_teacher`",
+        build=("model", "grid"),
     )
     model_cfg = stored.get("model")
     target = model_cfg.get("_target_") if isinstance(model_cfg, dict) else None

@@ -13,9 +13,10 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from bev360.config import check_config
+from bev360.errors import ConfigKeyError
 from bev360.lit_module import CONFIG_KEY, BEVLitModule
 from bev360.record import RunRecord
-from bev360.registry import check_targets
+from bev360.registry import check_stored_config
 from bev360.runs import (
     CHOICES_KEY,
     CONFIG_DIR,
@@ -48,27 +49,27 @@ def run_config_for(
 
     A ``data=...`` group override evaluates on that data instead; ``data.<key>=...`` overrides are applied on top
     of the checkpoint's data node. Checkpoints without a stored config use ``cfg`` as composed. The stored config
-    is data: it is refused, before anything is read from it, if any ``_target_`` in it is not registered
-    (:func:`bev360.registry.check_targets`).
+    is data: before anything is read from it, it is refused unless it is plain resolved data, written by a bev360
+    no newer than this one, naming registered ``_target_``\\s only, with values that fit
+    (:func:`bev360.registry.check_stored_config`).
     """
     path = ckpt_path if ckpt_path is not None else cfg.ckpt_path
     stored = checkpoint.get(CONFIG_KEY)
     if stored is None:
         log.warning(f"{path} carries no run config: building the model from the eval config")
         return cfg
-    if not isinstance(stored, dict):
-        raise TypeError(
-            f"checkpoint {path}: `{CONFIG_KEY}` is a {type(stored).__name__}, not the config mapping bev360.train "
-            "stores; use a checkpoint written by bev360.train"
-        )
-    check_targets(stored, source=f"checkpoint {path} (stored config `{CONFIG_KEY}`)")
-    stored_cfg = OmegaConf.create(stored)
-    merged = cfg.copy()
     overrides = _task_overrides()
     data_group = any(o.lstrip("+~").split("=")[0] == "data" for o in overrides)
-    for key in ("model", "grid", "camera") + (() if data_group else ("data",)):
+    keys = ("model", "grid", "camera") + (() if data_group else ("data",))
+    check_stored_config(stored, file=f"checkpoint {path}", key=CONFIG_KEY, written=checkpoint, build=keys)
+    # No interpolation is left (refused above), so this creates plain values: nothing resolves later.
+    stored_cfg = OmegaConf.create(stored)
+    merged = cfg.copy()
+    for key in keys:
         if key not in stored_cfg:
-            raise KeyError(f"checkpoint {path} config lacks `{key}`; it was not written by bev360.train")
+            raise ConfigKeyError(
+                f"checkpoint {path} config lacks `{key}`; it was not written by bev360.train"
+            )
         OmegaConf.update(merged, key, stored_cfg[key], merge=False, force_add=True)
     if not data_group:
         for o in overrides:

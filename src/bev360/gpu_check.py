@@ -183,7 +183,8 @@ def _load_run(checkpoint: str | Path) -> tuple[Any, Any]:
     from bev360.runs import read_checkpoint, stored_run_config
 
     ckpt = read_checkpoint(checkpoint)
-    cfg = OmegaConf.create(stored_run_config(ckpt, checkpoint))
+    # Checked as data (no interpolation left for OmegaConf to resolve when built), then the parts built: model, data.
+    cfg = OmegaConf.create(stored_run_config(ckpt, checkpoint, build=("model", "data")))
     model = instantiate(cfg.model)
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), cfg

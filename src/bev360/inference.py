@@ -3,8 +3,8 @@
 Both sources are files, so both are data (docs/portable-weights.md):
 
 * a training checkpoint (``.ckpt`` from ``bev360.train``) is read with ``torch.load(weights_only=True)``; its stored
-  run config (``bev360_config``) is checked with :func:`bev360.registry.check_targets` before anything is built,
-  and only its architecture parts (``model.backbone``/``sampler``/``neck``/``lattice_*``, ``grid``, ``camera``,
+  run config (``bev360_config``) is checked as data (:func:`bev360.registry.check_stored_config`) before anything
+  is built, and only its architecture parts (``model.backbone``/``sampler``/``neck``/``lattice_*``, ``grid``, ``camera``,
   ``data.image_size``) are used: the network is rebuilt through ``build_net`` and the ``net.*`` weights are loaded
   into it strictly. The loss, optimizer, trainer and callbacks of the training config are never built.
 * a pretrained folder (``config.json`` + ``model.safetensors``, ``BEVNet.save_pretrained``) goes through
@@ -99,6 +99,8 @@ def load_model(path: str | os.PathLike[str], map_location: str | torch.device = 
         FileNotFoundError: ``path`` does not exist.
         bev360.registry.UnregisteredTargetError: the stored config names a ``_target_`` outside the registry
             (nothing was built or imported).
+        bev360.registry.StoredConfigError: the stored config holds an interpolation or a value that is no config
+            data, was written by a newer bev360, or (``StoredConfigTypeError``) does not fit what is built.
         RuntimeError: the file does not load as a checkpoint, or its weights do not fit its config.
     """
     path = Path(path).expanduser()
@@ -112,7 +114,8 @@ def load_model(path: str | os.PathLike[str], map_location: str | torch.device = 
             "model.safetensors)"
         )
     checkpoint = read_checkpoint(path)
-    stored = stored_run_config(checkpoint, path)
+    # Plain data (no interpolation left to resolve when built), registered targets, values that fit what is built.
+    stored = stored_run_config(checkpoint, path, build=("model", "grid", "camera"))
     for key in ("model", "grid", "camera"):
         if not isinstance(stored.get(key), dict):
             raise RuntimeError(

@@ -30,8 +30,10 @@ from bev360.guards import (
 from bev360.metrics import RangeIoU, count_parameters, eff_score
 from bev360.models.net import BEVNet
 from bev360.models.norms import InstanceNorm2d
+from bev360.registry import check_stored_config, written_by
 
-#: Config key whose checkpoint entry holds the resolved run config (a plain dict).
+#: Config key whose checkpoint entry holds the resolved run config (a plain dict). Beside it, at the checkpoint's
+#: top level, ``bev360_version`` and ``bev360_record_schema`` record what wrote it (``bev360.registry.written_by``).
 CONFIG_KEY = "bev360_config"
 _PERSISTENT_GRADS_KEY = "bev360_persistent_grads"
 _STEP_GUARD_KEY = "bev360_step_guard"
@@ -450,12 +452,17 @@ class BEVLitModule(L.LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Store the run config, the skip counters and, without ``zero_grad``, the persisting gradients.
+        """Store the run config and what wrote it, the skip counters and, without ``zero_grad``, kept gradients.
+
+        What wrote it: the bev360 release and the run-record schema, under ``bev360.registry.VERSION_KEY`` and
+        ``SCHEMA_KEY`` at the checkpoint's top level, so a reader can refuse a checkpoint of a newer bev360 and
+        say which older one wrote a config it can no longer build.
 
         Refuses (``NonFiniteCheckpointError``) when the weights, buffers, optimizer state or kept gradients hold a
         NaN/inf: the step guard keeps them finite, so this is the last line should anything get past it.
         """
         checkpoint[CONFIG_KEY] = self.run_config
+        checkpoint.update(written_by())
         checkpoint[_STEP_GUARD_KEY] = self._step_guard.state_dict()
         if not self.hparams["zero_grad"]:
             checkpoint[_PERSISTENT_GRADS_KEY] = {
@@ -464,9 +471,21 @@ class BEVLitModule(L.LightningModule):
         assert_finite_checkpoint(checkpoint, _FINITE_KEYS)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Keep the stored config, the skip counters and the persisting gradients (restored when training starts)."""
+        """Keep the stored config, the skip counters and the persisting gradients (restored when training starts).
+
+        The stored config is checked as data first (``bev360.registry.check_stored_config``; nothing is built from
+        it here, so its values are not type-checked): one refused (an interpolation, an unregistered target, a
+        newer bev360) is never carried into the checkpoints of the resumed run.
+        """
         if checkpoint.get(CONFIG_KEY) is not None:
-            self.run_config = checkpoint[CONFIG_KEY]
+            path = getattr(self._trainer, "ckpt_path", None) if self._trainer is not None else None
+            self.run_config = check_stored_config(
+                checkpoint[CONFIG_KEY],
+                file=f"checkpoint {path or '(being restored)'}",
+                key=CONFIG_KEY,
+                written=checkpoint,
+                build=(),
+            )
         self._step_guard.load_state_dict(checkpoint.get(_STEP_GUARD_KEY) or {})
         self._pending_grads = checkpoint.get(_PERSISTENT_GRADS_KEY)
 

@@ -18,6 +18,13 @@ Registered by default:
 - the standard-library callables a config needs for values YAML cannot write (``_STDLIB``: a ``signal.Signals``
   member by its name, for the SLURM environment's ``requeue_signal``).
 
+Stored configs (a checkpoint's run config, a pretrained folder's ``config.json``) get one more check, the only
+one their readers use: :func:`check_stored_config`. bev360 writes them resolved, so any ``${...}`` left in a value
+is refused (resolved when the config is built, it could create a ``_target_`` no check saw, e.g.
+``${oc.create:{_target_: ...}}``), and so is a value that is no config data or a file a newer bev360 wrote
+(:data:`VERSION_KEY`, :data:`SCHEMA_KEY`); then the targets are checked as above and the values against the
+signatures they are given to.
+
 A user adds their own targets in one of two ways:
 
 - in code, before the config is checked: ``bev360.registry.register("my_pkg.necks.MyNeck")`` (a dotted path as
@@ -38,11 +45,15 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import inspect
-from collections.abc import Callable, Iterator, Mapping
+import re
+from collections.abc import Callable, Collection, Iterator, Mapping
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from bev360.config import ConfigTypeError
+from bev360.errors import UserError
 
 #: Entry-point group of user-registered targets.
 ENTRY_POINT_GROUP = "bev360.registry"
@@ -104,8 +115,21 @@ _registered: set[str] = set()
 _builtins_loaded = False
 
 
-class UnregisteredTargetError(ValueError):
+class UnregisteredTargetError(UserError, ValueError):
     """A config names a ``_target_`` that is not in the registry; nothing was built."""
+
+
+class StoredConfigError(UserError, ValueError):
+    """A stored config (a checkpoint's run config, a pretrained folder's ``config.json``) that is not plain data
+    this bev360 reads: an interpolation, a value that is no config data, a newer version; nothing was built."""
+
+
+class StoredConfigShapeError(StoredConfigError, TypeError):
+    """A stored config that is not a mapping."""
+
+
+class StoredConfigTypeError(StoredConfigError, ConfigTypeError):
+    """Stored config values that do not fit what this bev360 builds (e.g. an argument a later release removed)."""
 
 
 def register(target: str | Callable[..., Any]) -> str:
@@ -209,10 +233,10 @@ def check_targets(cfg: Any, *, source: str, skip: tuple[str, ...] = ()) -> None:
         if not is_registered(node["_target_"])
     ]
     if bad:
-        lines = "\n".join(f"  {key} = {_show(target)}" for key, target in bad)
+        keys = "; ".join(f"{key} = {_show(target)}" for key, target in bad)
         raise UnregisteredTargetError(
-            f"{source}: {len(bad)} `_target_` not registered with bev360.registry, so nothing was built:\n"
-            f"{lines}\n{_FIX}"
+            f"{source}: {len(bad)} `_target_` not registered with bev360.registry, so nothing was built: "
+            f"{keys}. {_FIX}"
         )
 
 
@@ -222,6 +246,167 @@ _FIX = (
     'bev360.registry.register("my_pkg.module.Name") before running, or declare it in the `bev360.registry` '
     "entry-point group of your package (see the bev360.registry docstring)."
 )
+
+
+# ---------------------------------------------------------------------------------------------- stored configs
+#: Keys under which a checkpoint (at its top level) and a pretrained folder's ``config.json`` record what wrote
+#: them: the bev360 release (``"0.1.0"``) and the run-record schema (``bev360.record.SCHEMA_VERSION``).
+VERSION_KEY = "bev360_version"
+SCHEMA_KEY = "bev360_record_schema"
+#: Nesting depth past which a stored config is refused: bev360 writes a handful of levels.
+MAX_STORED_DEPTH = 64
+
+
+def bev360_version() -> str:
+    """The installed bev360 release (package metadata, else ``bev360.__version__``)."""
+    try:
+        return importlib.metadata.version("bev360")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree that is not installed
+        from bev360 import __version__
+
+        return __version__
+
+
+def written_by() -> dict[str, Any]:
+    """What a checkpoint or ``config.json`` records about the bev360 that writes it: ``{VERSION_KEY, SCHEMA_KEY}``."""
+    from bev360.record import SCHEMA_VERSION
+
+    return {VERSION_KEY: bev360_version(), SCHEMA_KEY: SCHEMA_VERSION}
+
+
+def check_stored_config(
+    config: Any,
+    *,
+    file: str,
+    key: str | None = None,
+    written: Mapping[str, Any] | None = None,
+    build: Collection[str] | None = None,
+) -> dict[str, Any]:
+    """A stored config (a checkpoint's run config, a pretrained folder's ``config.json``) checked as plain data.
+
+    The one check every reader of a stored config runs before building anything from it (eval, resume, predict,
+    export, ``BEVNet.from_pretrained``, the distillation teacher, gpu_check). In order, it refuses:
+
+    - a config that is not a mapping (:class:`StoredConfigShapeError`);
+    - any value that is not plain config data (str, number, bool, null, list, mapping), and any string holding an
+      OmegaConf interpolation ``${...}``: bev360 writes stored configs resolved, so a legitimate one has none,
+      and one left in would be resolved, resolvers and all, when the config is built (:class:`StoredConfigError`);
+    - a file written by a newer bev360 (major.minor) or with a newer run-record schema, read from ``written``
+      (the checkpoint dict; by default ``config`` itself) under :data:`VERSION_KEY` / :data:`SCHEMA_KEY`;
+    - a ``_target_`` outside the registry (:func:`check_targets`);
+    - values that do not fit their target's signature, in the top-level keys ``build`` names (all by default):
+      :class:`StoredConfigTypeError`, which says when an older bev360 wrote the file (no version key, or an
+      older one), e.g. for a sampler argument a later release removed.
+
+    ``file`` names the file in messages (``checkpoint PATH``), ``key`` the entry holding the config in it
+    (``bev360_config``). Returns ``config`` (a plain dict) once it passed.
+    """
+    where = f"{file} (stored config `{key}`)" if key else file
+    if not isinstance(config, dict):
+        what = f"`{key}` is" if key else "holds"
+        raise StoredConfigShapeError(
+            f"{file}: {what} a {type(config).__name__}, not the config mapping bev360 writes; use a file written "
+            "by bev360 from a source you trust"
+        )
+    _check_plain(config, where)
+    _check_written_by(written if written is not None else config, file)
+    check_targets(config, source=where)
+    parts = config if build is None else {k: config[k] for k in build if k in config}
+    try:
+        from bev360.config import check_types
+
+        check_types(parts, source=where)
+    except ConfigTypeError as err:
+        lines = [line.strip() for line in str(err).splitlines() if line.startswith("  ")]
+        problems = "; ".join(lines) if lines else " ".join(str(err).split())
+        raise StoredConfigTypeError(
+            f"{where}: does not fit what this bev360 ({bev360_version()}) builds, so nothing was built: "
+            f"{problems}; {_age(written if written is not None else config)}"
+        ) from None
+    return config
+
+
+def _check_plain(value: Any, where: str, path: str = "", depth: int = 0) -> None:
+    """Refuse values that are not config data, strings holding an interpolation, and absurd nesting."""
+    shown = path or "(top level)"
+    if depth > MAX_STORED_DEPTH:
+        raise StoredConfigError(
+            f"{where}: `{shown}` is nested deeper than {MAX_STORED_DEPTH} levels; bev360 writes no such config"
+        )
+    if isinstance(value, dict):
+        for name, item in value.items():
+            if not isinstance(name, str | int) or isinstance(name, bool):
+                raise StoredConfigError(
+                    f"{where}: `{shown}` has a key of type {type(name).__name__} ({_show(name)}); config keys "
+                    "are strings"
+                )
+            _check_plain(item, where, f"{path}.{name}" if path else str(name), depth + 1)
+    elif isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            _check_plain(item, where, f"{path}[{i}]", depth + 1)
+    elif isinstance(value, str):
+        if "${" in value:
+            raise StoredConfigError(
+                f"{where}: `{shown}` holds an OmegaConf interpolation ({_show(value)}); bev360 stores configs "
+                "resolved, so this file was edited, and nothing was built: use one written by bev360 from a "
+                "source you trust"
+            )
+    elif value is not None and not isinstance(value, bool | int | float):
+        raise StoredConfigError(
+            f"{where}: `{shown}` holds a {type(value).__name__}, not config data (str, number, bool, null, list, "
+            "mapping); nothing was built: use a file written by bev360 from a source you trust"
+        )
+
+
+def _release(version: str) -> tuple[int, int] | None:
+    """(major, minor) of a release string like ``0.1.0`` or ``1.2.dev3``; None if it is none."""
+    match = re.match(r"(\d+)\.(\d+)(?:[.+\-a-z0-9]*)$", version)
+    return (int(match[1]), int(match[2])) if match else None
+
+
+def _check_written_by(written: Mapping[str, Any], file: str) -> None:
+    """Refuse a file a newer bev360 wrote (release or run-record schema); a file without the keys is older."""
+    from bev360.record import SCHEMA_VERSION
+
+    mine = bev360_version()
+    if VERSION_KEY in written:
+        version = written[VERSION_KEY]
+        release = _release(version) if isinstance(version, str) else None
+        if release is None:
+            raise StoredConfigError(
+                f"{file}: `{VERSION_KEY}` is {_show(version)}, not a bev360 release like {mine!r}; use a file "
+                "written by bev360"
+            )
+        if release > (_release(mine) or (0, 0)):
+            raise StoredConfigError(
+                f"{file}: `{VERSION_KEY}` is {version}: written by a newer bev360 than this one ({mine}), whose "
+                "configs this one may build wrongly; upgrade bev360 to read it"
+            )
+    if SCHEMA_KEY in written:
+        schema = written[SCHEMA_KEY]
+        if not isinstance(schema, int) or isinstance(schema, bool) or schema < 0:
+            raise StoredConfigError(
+                f"{file}: `{SCHEMA_KEY}` is {_show(schema)}, not a run-record schema version (0 to "
+                f"{SCHEMA_VERSION}); use a file written by bev360"
+            )
+        if schema > SCHEMA_VERSION:
+            raise StoredConfigError(
+                f"{file}: `{SCHEMA_KEY}` is {schema}: written with a newer run-record schema than this bev360 "
+                f"reads ({SCHEMA_VERSION}); upgrade bev360 to read it"
+            )
+
+
+def _age(written: Mapping[str, Any]) -> str:
+    """Which bev360 wrote a file whose config no longer fits, and the way out."""
+    version = written.get(VERSION_KEY)
+    if version is None:
+        return (
+            f"the file records no `{VERSION_KEY}`, so an older bev360 wrote it: retrain with this bev360, or read "
+            "it with the release that wrote it"
+        )
+    if version != bev360_version():
+        return f"bev360 {version} wrote it: retrain with this bev360, or read it with bev360 {version}"
+    return "fix the file, or write it again with bev360"
 
 
 def _show(target: Any) -> str:

@@ -13,7 +13,7 @@ import logging
 import math
 import subprocess
 import sys
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -242,7 +242,7 @@ def find_last_checkpoint(log_dir: str | Path, task_name: str, exclude: str | Pat
     )
 
 
-class CheckpointReadError(RuntimeError):
+class CheckpointReadError(UserError, RuntimeError):
     """A file that does not load as a checkpoint with ``torch.load(weights_only=True)``; ``reason`` says why."""
 
     def __init__(self, message: str, reason: str) -> None:
@@ -281,33 +281,45 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def stored_run_config(
-    checkpoint: Mapping[str, Any], path: str | Path, what: str = "checkpoint", fix: str = ""
+    checkpoint: Mapping[str, Any],
+    path: str | Path,
+    what: str = "checkpoint",
+    fix: str = "",
+    build: Collection[str] | None = None,
 ) -> dict[str, Any]:
-    """The run config a bev360 training checkpoint stores, checked against the registry before anyone reads it.
+    """The run config a bev360 training checkpoint stores, checked as data before anyone reads it.
 
-    ``what`` names the file in the messages (e.g. "teacher checkpoint"), ``fix`` says what to pass instead.
-    Raises :class:`CheckpointReadError` when the checkpoint stores none (not written by ``bev360.train``) and
-    ``bev360.registry.UnregisteredTargetError`` when it names a ``_target_`` outside the registry.
+    ``what`` names the file in the messages (e.g. "teacher checkpoint"), ``fix`` says what to pass instead,
+    ``build`` the top-level keys the caller builds (their values are type-checked; all by default). Raises
+    :class:`CheckpointReadError` when the checkpoint stores none (not written by ``bev360.train``), and what
+    :func:`bev360.registry.check_stored_config` raises: ``StoredConfigError`` (an interpolation, a value that is
+    no config data, a newer bev360 or record schema; ``StoredConfigTypeError`` for values that do not fit, e.g.
+    from an older release) and ``UnregisteredTargetError`` (a ``_target_`` outside the registry).
     """
     from bev360.lit_module import CONFIG_KEY
-    from bev360.registry import check_targets
+    from bev360.registry import check_stored_config
 
     stored = checkpoint.get(CONFIG_KEY)
-    if not isinstance(stored, dict):
+    if stored is None:
         raise CheckpointReadError(
             f"{what} {path} carries no run config (`{CONFIG_KEY}`), so its architecture is unknown; "
             f"{fix or 'use a checkpoint written by bev360.train'}",
             "no run config",
         )
-    check_targets(stored, source=f"{what} {path} (stored config `{CONFIG_KEY}`)")
-    return stored
+    return check_stored_config(stored, file=f"{what} {path}", key=CONFIG_KEY, written=checkpoint, build=build)
 
 
 def checkpoint_problem(path: str | Path) -> str | None:
-    """Why ``path`` cannot resume a run (it does not load, or lacks ``state_dict`` / ``global_step``); None if it can.
+    """Why ``path`` cannot resume a run (it does not load, lacks ``state_dict`` / ``global_step``, or its stored
+    config is refused); None if it can.
 
-    The file is read as data (:func:`read_checkpoint`), so nothing in it runs.
+    The file is read as data (:func:`read_checkpoint`) and its stored config checked as data
+    (:func:`bev360.registry.check_stored_config`; a resume builds nothing from it, so values are not type-checked),
+    so nothing in it runs.
     """
+    from bev360.lit_module import CONFIG_KEY
+    from bev360.registry import check_stored_config
+
     try:
         checkpoint = read_checkpoint(path)
     except CheckpointReadError as err:
@@ -319,6 +331,13 @@ def checkpoint_problem(path: str | Path) -> str | None:
         return f"is no Lightning training checkpoint (no {' or '.join(missing)})"
     if not isinstance(checkpoint["state_dict"], Mapping) or not isinstance(checkpoint["global_step"], int):
         return "has a malformed state_dict or global_step"
+    if checkpoint.get(CONFIG_KEY) is not None:
+        try:
+            check_stored_config(
+                checkpoint[CONFIG_KEY], file=str(path), key=CONFIG_KEY, written=checkpoint, build=()
+            )
+        except UserError as err:  # StoredConfigError, UnregisteredTargetError: the message names the key
+            return f"is refused as data: {err}"
     return None
 
 

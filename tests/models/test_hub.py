@@ -12,7 +12,15 @@ import torch
 from bev360 import config
 from bev360.models import BEVNet, ModelCardInfo, build_net
 from bev360.models.hub import FORMAT_VERSION, PretrainedFormatError
-from bev360.registry import UnregisteredTargetError
+from bev360.record import SCHEMA_VERSION
+from bev360.registry import (
+    SCHEMA_KEY,
+    VERSION_KEY,
+    StoredConfigError,
+    StoredConfigTypeError,
+    UnregisteredTargetError,
+    bev360_version,
+)
 from helpers.config import TINY_COARSE_FINE, TINY_GRID
 
 TINY = [*TINY_GRID, "data.image_size=[64,128]"]
@@ -60,6 +68,7 @@ def test_from_pretrained_round_trip_gives_equal_outputs(sampler: str, tmp_path: 
 def test_config_json_rebuilds_without_downloads_and_names_only_registered_targets(dense_folder: Path) -> None:
     cfg = json.loads((dense_folder / "config.json").read_text())
     assert cfg["bev360_format"] == FORMAT_VERSION and cfg["image_size"] == [64, 128]
+    assert cfg[VERSION_KEY] == bev360_version() and cfg[SCHEMA_KEY] == SCHEMA_VERSION
     assert cfg["backbone"]["pretrained"] is None and cfg["backbone"]["name"] == "resnet18"
     assert cfg["grid"] == {"_target_": "bev360.geometry.BEVGrid", "rows": 40, "cols": 40, "resolution": 2.5,
                            "heights": cfg["grid"]["heights"]}  # fmt: skip
@@ -115,6 +124,58 @@ def test_a_crafted_config_json_is_refused(dense_folder: Path, tmp_path: Path) ->
     with pytest.raises(UnregisteredTargetError, match=r"neck\._target_ = 'os\.system'"):
         BEVNet.from_pretrained(crafted)
     assert not (tmp_path / "pwned").exists()
+
+
+def test_an_interpolation_in_config_json_is_refused_and_never_resolved(
+    dense_folder: Path, tmp_path: Path
+) -> None:
+    """An ordinary value holding ``${oc.create:{_target_: ...}}`` passes a check of the literal targets; it is
+    refused as an interpolation (bev360 writes config.json resolved) before anything is built."""
+    marker = tmp_path / "pwned"
+
+    def craft(cfg: dict) -> None:
+        cfg["grid"]["rows"] = f"${{oc.create:{{_target_: builtins.open, _args_: ['{marker}', w]}}}}"
+
+    crafted = _edit_config(dense_folder, tmp_path, craft)
+    with pytest.raises(StoredConfigError, match=r"`grid\.rows` holds an OmegaConf interpolation") as err:
+        BEVNet.from_pretrained(crafted)
+    assert str(crafted / "config.json") in str(err.value) and "\n" not in str(err.value)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), [(VERSION_KEY, "99.1.0"), (SCHEMA_KEY, SCHEMA_VERSION + 1)], ids=["release", "schema"]
+)
+def test_a_folder_of_a_newer_bev360_is_refused_naming_file_key_and_version(
+    dense_folder: Path, tmp_path: Path, key: str, value
+) -> None:
+    folder = _edit_config(dense_folder, tmp_path, lambda c: c.update({key: value}))
+    with pytest.raises(
+        StoredConfigError, match=rf"`{key}` is {value}: written .*newer.*upgrade bev360"
+    ) as err:
+        BEVNet.from_pretrained(folder)
+    assert str(folder / "config.json") in str(err.value)
+
+
+def test_an_older_folder_with_a_removed_sampler_argument_names_file_and_key(
+    dense_folder: Path, tmp_path: Path
+) -> None:
+    def older(cfg: dict) -> None:
+        cfg.pop(VERSION_KEY)
+        cfg.pop(SCHEMA_KEY)
+        cfg["sampler"]["foo"] = 3
+
+    folder = _edit_config(dense_folder, tmp_path, older)
+    with pytest.raises(
+        StoredConfigTypeError, match=r"sampler\.foo: not a parameter of .*DenseSampler"
+    ) as err:
+        BEVNet.from_pretrained(folder)
+    message = str(err.value)
+    assert (
+        str(folder / "config.json") in message
+        and "an older bev360 wrote it" in message
+        and "\n" not in message
+    )
 
 
 @pytest.mark.parametrize(

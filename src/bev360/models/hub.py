@@ -9,8 +9,11 @@ The folder is the Hugging Face Hub layout, so the same three files load from a l
 * ``config.json`` — the architecture, enough to rebuild the network without the training config: the
   ``backbone``, ``sampler`` and ``neck`` nodes as the ``conf/`` groups write them (``_target_`` + arguments), the
   sampler lattice (``lattice_stride``, ``lattice_heights``), the output ``grid`` and the ``camera`` (each a
-  ``_target_`` node), the input ``image_size`` (H, W) and ``bev360_format`` (:data:`FORMAT_VERSION`). Reading it is
-  reading data: every ``_target_`` is checked against :mod:`bev360.registry` before anything is built.
+  ``_target_`` node), the input ``image_size`` (H, W), ``bev360_format`` (:data:`FORMAT_VERSION`), and what wrote
+  it: ``bev360_version`` (the bev360 release) and ``bev360_record_schema`` (the run-record schema version). Reading
+  it is reading data (:func:`bev360.registry.check_stored_config`): before anything is built, a folder written by
+  a newer bev360, an interpolation ``${...}`` in any value, an unregistered ``_target_`` or a value that does not
+  fit its target is refused, naming the file and the key.
 * ``README.md`` — the model card (``huggingface_hub.ModelCard`` from ``templates/model_card.md.j2``): the
   architecture, the parameter count, the training data, IoU_100/50/20 and the efficiency score of the run, and the
   command that trained it.
@@ -31,8 +34,9 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from bev360.errors import UserError
 from bev360.geometry import BEVGrid, DualFisheyeCamera
-from bev360.registry import check_targets
+from bev360.registry import check_stored_config, written_by
 
 if TYPE_CHECKING:
     from bev360.models.net import BEVNet
@@ -49,7 +53,7 @@ TAGS = ("bev360", "bird's-eye-view", "semantic-segmentation", "fisheye", "360-ca
 _TEMPLATE = Path(__file__).with_name("templates") / "model_card.md.j2"
 
 
-class PretrainedFormatError(ValueError):
+class PretrainedFormatError(UserError, ValueError):
     """A pretrained folder or its ``config.json`` is not one bev360 can rebuild a network from."""
 
 
@@ -139,6 +143,7 @@ def arch_config(net: BEVNet) -> dict[str, Any]:
     image_size = getattr(net, "image_size", None)
     return {
         "bev360_format": FORMAT_VERSION,
+        **written_by(),
         "architecture": "BEVNet",
         **parts,
         "grid": grid_config(net.out_grid),
@@ -148,7 +153,9 @@ def arch_config(net: BEVNet) -> dict[str, Any]:
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read and check a ``config.json``: JSON object, known format version, the keys a rebuild needs, registry."""
+    """Read and check a ``config.json`` as data: JSON object, known format, the keys a rebuild needs, then
+    :func:`bev360.registry.check_stored_config` (no interpolation, no newer bev360, registered targets, typed values).
+    """
     path = Path(path)
     try:
         config = json.loads(path.read_text(encoding="utf-8"))
@@ -184,8 +191,7 @@ def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise PretrainedFormatError(
             f"{path}: `image_size` must be [H, W] positive integers, got {image_size!r}"
         )
-    check_targets(config, source=str(path))
-    return config
+    return check_stored_config(config, file=str(path))
 
 
 def build_from_config(config: Mapping[str, Any]) -> BEVNet:
