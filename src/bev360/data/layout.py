@@ -335,8 +335,15 @@ class LabelObject:
     box: np.ndarray
 
     def __post_init__(self) -> None:
-        if not isinstance(self.cls, str) or not self.cls or any(ch.isspace() for ch in self.cls):
-            raise ValueError(f"label class must be a non-empty name without whitespace, got {self.cls!r}")
+        if (
+            not isinstance(self.cls, str)
+            or not self.cls.isprintable()
+            or not self.cls
+            or any(ch.isspace() for ch in self.cls)
+        ):
+            raise ValueError(
+                f"label class must be a non-empty printable name without whitespace, got {self.cls!r}"
+            )
         box = np.asarray(self.box, dtype=np.float64).reshape(-1)
         if box.shape != (7,):
             raise ValueError(f"label box must hold 7 values [x, y, z, dx, dy, dz, yaw], got {box.shape[0]}")
@@ -417,6 +424,31 @@ class LabelLimits:
 LABEL_LIMITS = LabelLimits()
 
 
+#: Line breaks of a text file as editors and ``open()`` count them: other Unicode separators (\x0b, \x85,
+#: \u2028, ...) stay inside a line, so the line numbers in errors match what the user's editor shows.
+_LINE_BREAK = re.compile(r"\r\n|\r|\n")
+
+
+def _text_lines(path: Path) -> list[str]:
+    """The lines of a UTF-8 text file (a leading BOM dropped); bytes that are not UTF-8 are an error naming the line."""
+    data = path.read_bytes().removeprefix(b"\xef\xbb\xbf")  # the UTF-8 BOM some editors write
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        lineno = len(_LINE_BREAK.findall(data[: err.start].decode("utf-8", errors="replace"))) + 1
+        raise DatasetFormatError(
+            path, f"not UTF-8 text (byte {err.start}); the file is damaged", lineno
+        ) from None
+    return _LINE_BREAK.split(text)
+
+
+def _decimal(token: str) -> float:
+    """A number written in ASCII decimal notation; Python's other spellings ('1_0', non-ASCII digits) are refused."""
+    if not token.isascii() or "_" in token:
+        raise ValueError(f"not a decimal number: {token!r}")
+    return float(token)
+
+
 def read_labels(path: str | Path, limits: LabelLimits | None = None) -> list[LabelObject]:
     """Objects of one label file; lines are ``class h w l x y z yaw`` (KITTI size order,
     docs/reference.md#label-files), each checked against ``limits`` (default ``LABEL_LIMITS``).
@@ -426,7 +458,7 @@ def read_labels(path: str | Path, limits: LabelLimits | None = None) -> list[Lab
     if not path.is_file():
         raise DatasetFormatError(path, "label file is missing")
     objects = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+    for lineno, line in enumerate(_text_lines(path), start=1):
         tokens = line.split()
         if not tokens:
             continue
@@ -436,8 +468,12 @@ def read_labels(path: str | Path, limits: LabelLimits | None = None) -> list[Lab
                 f"expected 8 tokens 'class h w l x y z yaw', got {len(tokens)}: {line.strip()!r}",
                 lineno,
             )
+        if not tokens[0].isprintable():  # a NUL, a stray BOM, a control byte: a damaged file, not a class
+            raise DatasetFormatError(
+                path, f"class name {tokens[0]!r} holds an unprintable character: {line.strip()!r}", lineno
+            )
         try:
-            h, w, length, x, y, z, yaw = (float(t) for t in tokens[1:])
+            h, w, length, x, y, z, yaw = (_decimal(t) for t in tokens[1:])
         except ValueError:
             raise DatasetFormatError(path, f"non-numeric value in {line.strip()!r}", lineno) from None
         problem = limits.problem(LABEL_TOKENS[1:], (h, w, length, x, y, z, yaw))
@@ -498,14 +534,14 @@ def read_oxts(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetFormatError(path, "oxts file is missing")
-    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    tokens = lines[0].split() if lines else []
+    lines = _text_lines(path)
+    tokens = lines[0].split()
     if len(tokens) != len(OXTS_FIELDS):
         raise DatasetFormatError(
             path, f"first line must hold 6 floats {' '.join(OXTS_FIELDS)}, got {len(tokens)}", 1
         )
     try:
-        return np.array([float(t) for t in tokens], dtype=np.float64)
+        return np.array([_decimal(t) for t in tokens], dtype=np.float64)
     except ValueError:
         raise DatasetFormatError(path, f"non-numeric value in {lines[0].strip()!r}", 1) from None
 
@@ -731,7 +767,7 @@ def read_md5sums(path: str | Path) -> dict[str, str]:
     if not path.is_file():
         raise DatasetFormatError(path, "md5 list is missing")
     out = {}
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(_text_lines(path), start=1):
         if not line.strip():
             continue
         parts = line.strip().split(maxsplit=1)
