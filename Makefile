@@ -28,7 +28,8 @@ STORAGE ?= sqlite:///logs/optuna/$(STUDY).db
 QUICK_SWEEP ?= trainer.max_epochs=3 'data.image_size=[192,384]' test=false
 RUNS ?= logs
 
-.PHONY: install lock test test-deps train data lint format clean help sweep sweep-grid report dashboard
+.PHONY: install lock test test-deps train data lint format clean help sweep sweep-grid report dashboard docs docs-img \
+        docs-img-show docs-img-quickstart docs-img-coarse-fine docs-img-predict docs-img-report
 
 help:
 	@echo "make install  - create .venv and install bev360 with its dev extras, versions from $(CONSTRAINTS) (idempotent)"
@@ -38,6 +39,10 @@ help:
 	@echo "make data     - generate the default synthetic dataset into $(DATA_DIR)"
 	@echo "make lint     - ruff check + format check + mypy (config: [tool.mypy] in pyproject.toml)"
 	@echo "make gpu-check - on one CUDA GPU: smoke trainings, bench of the paper presets, CPU parity (<= 8 min)"
+	@echo "make docs     - build the documentation site into site/ (mkdocs --strict, API pages from docstrings)"
+	@echo "make docs-img - regenerate the pictures in docs/img (about 2 h on 2 CPU cores: three trainings and make sweep;"
+	@echo "                the report screenshot needs Chromium); parts: docs-img-show (seconds), docs-img-predict (~8 min),"
+	@echo "                docs-img-quickstart (~17 min), docs-img-coarse-fine (~50 min), docs-img-report (15-45 min)"
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -123,6 +128,59 @@ lint: install
 format: install
 	$(VENV)/bin/ruff format src tests
 	$(VENV)/bin/ruff check --fix src tests
+
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict -d site
+
+# The pictures in docs/img, each made by the command its page gives (docs/results.md, docs/commands.md). Runs go to
+# $(DOCS_IMG_LOGS), so each step finds its own newest run. DOCS_IMG_ARGS is appended to every training (e.g.
+# DOCS_IMG_ARGS=debug=smoke DOCS_IMG=/tmp/img checks the chain in minutes without touching docs/img).
+DOCS_IMG ?= docs/img
+DOCS_IMG_LOGS ?= logs/docs-img
+DOCS_IMG_ARGS ?=
+DOCS_IMG_STUDY ?= gamma_quick
+# held-out frame 370 of the default synthetic set (its test block is frames 336-383)
+DOCS_IMG_FRAME ?= 0000000370
+newest_run = $$(ls -d $(DOCS_IMG_LOGS)/$(1)/runs/*/ | tail -1)
+last_val_picture = $$(ls $(call newest_run,$(1))bev/val_*.png | tail -1)
+CHROMIUM ?= $$(command -v chromium || command -v chromium-browser || command -v google-chrome)
+
+docs-img: docs-img-show docs-img-predict docs-img-quickstart docs-img-coarse-fine docs-img-report
+
+docs-img-show: data
+	@mkdir -p $(DOCS_IMG)
+	$(PY) -m bev360.data show $(DATA_DIR) --index 0 --out $(DOCS_IMG)/synthetic_show.png
+
+docs-img-quickstart: data
+	@mkdir -p $(DOCS_IMG)
+	$(PY) -m bev360.train experiment=quickstart paths.log_dir=$(DOCS_IMG_LOGS) $(DOCS_IMG_ARGS) task_name=quickstart
+	cp "$(call last_val_picture,quickstart)" $(DOCS_IMG)/quickstart_bev.png
+
+docs-img-coarse-fine: data
+	@mkdir -p $(DOCS_IMG)
+	$(PY) -m bev360.train experiment=quickstart sampler=coarse_fine paths.log_dir=$(DOCS_IMG_LOGS) $(DOCS_IMG_ARGS) \
+	  task_name=quickstart_coarse_fine
+	cp "$(call last_val_picture,quickstart_coarse_fine)" $(DOCS_IMG)/quickstart_coarse_fine_bev.png
+
+docs-img-predict: data
+	@mkdir -p $(DOCS_IMG) $(DOCS_IMG_LOGS)
+	$(PY) -m bev360.train experiment=quickstart trainer.max_epochs=4 paths.log_dir=$(DOCS_IMG_LOGS) $(DOCS_IMG_ARGS) \
+	  task_name=demo
+	rm -rf $(DOCS_IMG_LOGS)/predict
+	$(PY) -m bev360.predict ckpt_path=$(call newest_run,demo)checkpoints/last.ckpt \
+	  input=$(DATA_DIR)/image/data/$(DOCS_IMG_FRAME).png out=$(DOCS_IMG_LOGS)/predict
+	cp $(DOCS_IMG_LOGS)/predict/$(DOCS_IMG_FRAME).png $(DOCS_IMG)/predict.png
+
+docs-img-report: install
+	@mkdir -p $(DOCS_IMG) $(DOCS_IMG_LOGS)/optuna
+	@test -n "$(CHROMIUM)" || { echo "error: docs-img-report needs Chromium for the screenshot: apt-get install -y chromium" >&2; exit 2; }
+	$(PY) -m bev360.train hparams_search=gamma_optuna hydra.sweeper.study_name=$(DOCS_IMG_STUDY) hydra.sweeper.n_trials=4 \
+	  hydra.sweeper.storage=sqlite:///$(DOCS_IMG_LOGS)/optuna/$(DOCS_IMG_STUDY).db paths.log_dir=$(DOCS_IMG_LOGS) \
+	  $(QUICK_SWEEP) $(DOCS_IMG_ARGS)
+	$(PY) -m bev360.report $(DOCS_IMG_LOGS)/optuna/$(DOCS_IMG_STUDY) --study $(DOCS_IMG_STUDY) \
+	  --storage sqlite:///$(DOCS_IMG_LOGS)/optuna/$(DOCS_IMG_STUDY).db --out $(DOCS_IMG_LOGS)/$(DOCS_IMG_STUDY).html
+	"$(CHROMIUM)" --headless --no-sandbox --disable-gpu --hide-scrollbars --window-size=1400,2000 \
+	  --screenshot=$(abspath $(DOCS_IMG))/report.png file://$(abspath $(DOCS_IMG_LOGS))/$(DOCS_IMG_STUDY).html
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build dist src/*.egg-info
