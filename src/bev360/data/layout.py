@@ -20,6 +20,7 @@ import json
 import math
 import os
 import pickle
+import pickletools
 import re
 import threading
 import warnings
@@ -600,6 +601,12 @@ def write_dataformat(path: str | Path, modality: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- split pickle
+def _one_line(err: BaseException, limit: int = 200) -> str:
+    """An exception's message on one line, cut to ``limit`` characters (it may quote bytes of the file)."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def _numpy_global(module: str, name: str):
     # numpy 2 moved numpy.core → numpy._core; pickles from either era name one of the two.
     for candidate in (
@@ -639,6 +646,8 @@ def _validate_indices(path: Path | str, key: str, arr: object) -> np.ndarray:
     if not isinstance(arr, np.ndarray) or arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
         desc = f"{type(arr).__name__} {getattr(arr, 'dtype', '')} {getattr(arr, 'shape', '')}".strip()
         raise DatasetFormatError(path, f"{key!r} must be a 1-D integer numpy array, got {desc}")
+    if arr.size and arr.dtype.kind == "u" and arr.max() > np.iinfo(np.int64).max:  # would wrap to negative
+        raise DatasetFormatError(path, f"{key!r} holds index {int(arr.max())}, beyond any frame number")
     arr = arr.astype(np.int64)
     if arr.size and arr.min() < 0:
         raise DatasetFormatError(path, f"{key!r} holds negative index {int(arr.min())}")
@@ -649,7 +658,12 @@ def _validate_indices(path: Path | str, key: str, arr: object) -> np.ndarray:
 
 def _validate_split(path: Path | str, obj: object) -> dict[str, np.ndarray]:
     if not isinstance(obj, dict) or set(obj) != set(_SPLIT_KEYS):
-        keys = sorted(map(str, obj)) if isinstance(obj, dict) else type(obj).__name__
+        # Keys other than text are named by type: quoting a deeply nested tuple would itself overflow the stack.
+        keys = (
+            sorted(k[:40] if isinstance(k, str) else f"<{type(k).__name__}>" for k in obj)[:8]
+            if isinstance(obj, dict)
+            else type(obj).__name__
+        )
         raise DatasetFormatError(path, f"split must be a dict with keys {list(_SPLIT_KEYS)}, got {keys}")
     out = {key: _validate_indices(path, key, obj[key]) for key in _SPLIT_KEYS}
     overlap = np.intersect1d(out["train_indices"], out["test_indices"])
@@ -660,15 +674,52 @@ def _validate_split(path: Path | str, obj: object) -> dict[str, np.ndarray]:
     return out
 
 
+#: Most pickle operations a split file may hold. Two pickled integer arrays take about 40; the bound keeps any
+#: nesting shallow, since unpickling a dict key nested 300 000 tuples deep overflows the C stack (a segfault).
+_MAX_SPLIT_OPCODES = 10_000
+
+
+def _count_split_opcodes(path: Path, data: bytes) -> None:
+    """Refuse a pickle with more operations than a split needs, reading its opcodes without building anything."""
+    try:
+        for count, _ in enumerate(pickletools.genops(data), start=1):
+            if count > _MAX_SPLIT_OPCODES:
+                raise DatasetFormatError(
+                    path,
+                    f"holds more than {_MAX_SPLIT_OPCODES} pickle operations; a split pickle is two "
+                    f"integer arrays {list(_SPLIT_KEYS)} (write it with bev360.data.layout.write_split)",
+                )
+    except ValueError as err:  # an unknown opcode or a truncated argument
+        raise DatasetFormatError(path, f"not a valid split pickle: {err}") from None
+
+
+#: What unpickling a malformed file can raise: the unpickler builds only numpy arrays and plain containers,
+#: so each of these is a damaged or foreign file, never a fault of bev360.
+_UNPICKLE_ERRORS = (
+    pickle.UnpicklingError,
+    EOFError,
+    ValueError,
+    TypeError,
+    AttributeError,
+    IndexError,
+    KeyError,
+    OverflowError,
+    RecursionError,
+    MemoryError,
+)
+
+
 def read_split(path: str | Path) -> dict[str, np.ndarray]:
     """Load a split pickle without running code: ``{"train_indices", "test_indices"}`` int64 arrays."""
     path = Path(path)
     if not path.is_file():
         raise DatasetLayoutError(f"missing split file {path}")
+    data = path.read_bytes()
+    _count_split_opcodes(path, data)
     try:
-        obj = _SplitUnpickler(io.BytesIO(path.read_bytes())).load()
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as err:
-        raise DatasetFormatError(path, f"not a valid split pickle: {err}") from None
+        obj = _SplitUnpickler(io.BytesIO(data)).load()
+    except _UNPICKLE_ERRORS as err:
+        raise DatasetFormatError(path, f"not a valid split pickle: {_one_line(err)}") from None
     return _validate_split(path, obj)
 
 
