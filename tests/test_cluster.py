@@ -126,7 +126,7 @@ def test_a_run_id_the_processes_cannot_share_is_refused(
 ) -> None:
     for key, value in env.items():
         no_cluster.setenv(key, value)
-    with pytest.raises(RunIdError) as err:
+    with pytest.raises(RunIdError, match=re.escape(message)) as err:
         resolve_run_id()
     assert str(err.value).startswith(message)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 
 import pytest
 import torch
@@ -94,7 +95,7 @@ def test_geometry_is_one_source_for_data_and_model() -> None:
 
 
 def test_unknown_choice_lists_the_valid_options() -> None:
-    with pytest.raises(MissingConfigException) as info:
+    with pytest.raises(MissingConfigException, match="foo") as info:
         compose_config("train", ["sampler=foo", *PATHS])
     message = str(info.value)
     assert "foo" in message and "dense" in message and "coarse_fine" in message
@@ -162,7 +163,7 @@ def test_debug_configs_compose(debug: str) -> None:
 
 def test_eval_config_requires_a_checkpoint() -> None:
     cfg = compose_config("eval", PATHS)
-    with pytest.raises(MissingMandatoryValue):
+    with pytest.raises(MissingMandatoryValue, match="Missing mandatory value: ckpt_path"):
         _ = cfg.ckpt_path
     cfg = compose_config("eval", ["ckpt_path=/some/file.ckpt", *PATHS])
     assert cfg.ckpt_path == "/some/file.ckpt" and cfg.trainer.devices == 1 and "csv" in cfg.logger
@@ -309,7 +310,41 @@ def test_the_product_has_every_combination() -> None:
     assert set(NECKS) == {p.stem for p in (CONFIG_DIR / "neck").glob("*.yaml")}
 
 
-@pytest.mark.slow
+#: Keys of the resolved ``model`` node the network does not read (the module's own switches, the loss, the
+#: optimisation): combinations equal in everything else build the same network.
+NOT_THE_NET = {
+    "loss",
+    "optimizer",
+    "scheduler",
+    "zero_grad",
+    "divide_accumulated_loss",
+    "double_count_last_batch",
+    "scheduler_extra_steps",
+    "scheduler_interval",
+    "viz_every_n_val_steps",
+    "ranges_m",
+    "max_consecutive_skipped_steps",
+}
+#: Network configs (JSON of the resolved ``model`` node less ``NOT_THE_NET``) whose build passed every check, with
+#: the combination that built it: each distinct network is built once per session, not once per loss and compat.
+BUILT_NETS: dict[str, tuple] = {}
+
+
+def _net_key(model: dict) -> str:
+    return json.dumps({k: v for k, v in model.items() if k not in NOT_THE_NET}, sort_keys=True, default=str)
+
+
+def test_the_net_key_tells_networks_apart_and_ignores_what_the_net_does_not_read() -> None:
+    base = resolved_config(compose_config("train", PATHS))["model"]
+    assert _net_key({**base, "loss": {"seg": "bce"}, "zero_grad": not base["zero_grad"]}) == _net_key(base)
+    for key, value in (("neck", {"out_channels": 7}), ("lattice_stride", 3), ("channels_last", False)):
+        assert _net_key({**base, key: value}) != _net_key(base), key
+    paper = resolved_config(compose_config("train", ["compat=paper", *PATHS]))["model"]
+    assert _net_key(paper) != _net_key(
+        base
+    )  # compat=paper sets the backbone's and the sampler's switches too
+
+
 @pytest.mark.parametrize(("experiment", "sampler", "backbone", "neck", "loss", "compat"), PRODUCT)
 def test_every_option_builds_inside_every_experiment(
     experiment: str | None, sampler: str, backbone: str, neck: str, loss: str, compat: str
@@ -322,14 +357,29 @@ def test_every_option_builds_inside_every_experiment(
         f"compat={compat}",
     ]
     cfg = compose_config("train", [*_experiment(experiment), *overrides, *PATHS])
-    resolved_config(cfg)  # every interpolation outside `hydra` resolves
+    resolved = resolved_config(cfg)  # every interpolation outside `hydra` resolves
+    model_cfg = resolved["model"]
+    paper = compat == "paper"  # the experiment keeps the compat option's switches
+    assert model_cfg["zero_grad"] is not paper and model_cfg["double_count_last_batch"] is paper
+    assert model_cfg["backbone"]["reference_batchnorm"] is paper
+    # the loss, which the network does not read, is built for every combination
+    loss_fn = instantiate(cfg.model.loss)
+    assert loss_fn.seg == loss and loss_fn.mask_loss_to_sampled_cells is not paper
+    datamodule = instantiate(cfg.data)
+    assert datamodule.hparams.get("image_size", cfg.data.image_size) == cfg.data.image_size
+    key = _net_key(model_cfg)
+    if key in BUILT_NETS:
+        # the network config of a combination built and checked already: only the loss, the module's switches
+        # (both checked above) or the experiment differ, never a part of the network or the compat option
+        built = BUILT_NETS[key]
+        assert (*built[1:4], built[5]) == (sampler, backbone, neck, compat)
+        return
     torch.manual_seed(0)
     model = instantiate(cfg.model)
     net = model.net
     assert type(net.sampler).__name__ == SAMPLERS[sampler]
     assert type(net.neck).__name__ == NECKS[neck]
     assert net.backbone.name == backbone and model.loss.seg == loss
-    paper = compat == "paper"  # the experiment keeps the compat option's switches
     assert model.hparams.zero_grad is not paper and model.loss.mask_loss_to_sampled_cells is not paper
     assert net.backbone.reference_batchnorm is paper and model.val_iou.double_count_last is paper
     # one BEV width and one neck width, honoured by whichever sampler and neck were chosen
@@ -340,8 +390,7 @@ def test_every_option_builds_inside_every_experiment(
     assert bev_width == cfg.model.sampler.get("bev_channels", 128)
     # the experiment's lattice, whatever the sampler
     assert net.grid == instantiate(cfg.grid).coarsened(cfg.model.lattice_stride, cfg.model.lattice_heights)
-    datamodule = instantiate(cfg.data)
-    assert datamodule.hparams.get("image_size", cfg.data.image_size) == cfg.data.image_size
+    BUILT_NETS[key] = (experiment, sampler, backbone, neck, loss, compat)
 
 
 def test_quickstart_keeps_its_budget_with_the_coarse_fine_sampler() -> None:

@@ -3,6 +3,7 @@ runs, what the student's run record and checkpoint hold, the frozen teacher, and
 
 from __future__ import annotations
 
+import math
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -383,6 +384,37 @@ def test_binary_kd_is_zero_where_the_student_agrees_and_grows_as_it_departs() ->
     moved = teacher.clone()
     moved[..., 2] += 5.0
     assert float(binary_kd(moved, teacher, mask=mask)) == pytest.approx(0.0, abs=1e-7)
+
+
+def _bernoulli_kl(p: float, q: float) -> float:
+    """KL(Bernoulli(p) ‖ Bernoulli(q)) in nats, written out."""
+    return p * math.log(p / q) + (1 - p) * math.log((1 - p) / (1 - q))
+
+
+def _sigmoid(x: float) -> float:
+    return 1 / (1 + math.exp(-x))
+
+
+def test_binary_kd_is_t_squared_times_the_forward_kl_worked_by_hand() -> None:
+    """Two cells at T = 2: T² · mean KL(teacher ‖ student) of the tempered probabilities; neither the reverse
+    KL(student ‖ teacher) nor the KL without T² gives the same figure."""
+    teacher, student, temperature = [6.0, -1.0], [0.0, 1.5], 2.0
+    p = [_sigmoid(t / temperature) for t in teacher]  # 0.9526, 0.3775
+    q = [_sigmoid(s / temperature) for s in student]  # 0.5, 0.6792
+    forward = sum(_bernoulli_kl(a, b) for a, b in zip(p, q)) / 2
+    reverse = sum(_bernoulli_kl(b, a) for a, b in zip(p, q)) / 2
+    expected = temperature**2 * forward
+    assert expected == pytest.approx(1.3863, abs=1e-4)  # the hand computation itself, pinned
+    as_map = lambda v: torch.tensor(v).view(1, 1, 1, -1)  # noqa: E731  (B, 1, R, C) logits
+    got = float(binary_kd(as_map(student), as_map(teacher), temperature=temperature))
+    assert got == pytest.approx(expected, rel=1e-5)
+    # the alternatives this pins out are far from it
+    for wrong in (forward, temperature**2 * reverse, reverse):
+        assert abs(wrong - expected) > 0.5 and got != pytest.approx(wrong, rel=1e-2)
+    # at T = 1 there is no factor: plain KL of the untempered probabilities
+    p1, q1 = _sigmoid(teacher[0]), _sigmoid(student[0])
+    got1 = float(binary_kd(as_map(student[:1]), as_map(teacher[:1]), temperature=1.0))
+    assert got1 == pytest.approx(_bernoulli_kl(p1, q1), rel=1e-5)
 
 
 @pytest.mark.parametrize(

@@ -153,7 +153,7 @@ def test_eval_refuses_a_checkpoint_that_names_an_unregistered_target(
     instantiate(OmegaConf.create(marker_node("builtins.open", tmp_path / "control")))
     assert (tmp_path / "control").exists()
 
-    with pytest.raises(UnregisteredTargetError) as err:
+    with pytest.raises(UnregisteredTargetError, match=r"1 `_target_`") as err:
         evaluate(compose_eval(f"ckpt_path={crafted}"))
     assert str(err.value).startswith(f"checkpoint {crafted} (stored config `{CONFIG_KEY}`): 1 `_target_`")
     assert f"{key}._target_ = {target!r}" in str(err.value)

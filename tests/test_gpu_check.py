@@ -81,7 +81,7 @@ def test_command_line_refuses_without_cuda(tmp_path: Path) -> None:
 
 
 def test_help_exits_zero(capsys) -> None:
-    with pytest.raises(SystemExit) as exc:
+    with pytest.raises(SystemExit, match="^0$") as exc:
         gpu_check.parse_args(["--help"])
     assert exc.value.code == 0
     text = capsys.readouterr().out

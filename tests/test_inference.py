@@ -59,7 +59,7 @@ def test_a_crafted_checkpoint_is_refused_before_anything_is_built(
     ckpt[CONFIG_KEY]["model"]["backbone"]["mode"] = "w"
     crafted = tmp_path / "crafted.ckpt"
     torch.save(ckpt, crafted)
-    with pytest.raises(UnregisteredTargetError) as err:
+    with pytest.raises(UnregisteredTargetError, match="builtins.open") as err:
         load_model(crafted)
     assert "model.backbone._target_ = 'builtins.open'" in str(err.value) and str(crafted) in str(err.value)
     assert not (tmp_path / "pwned").exists()

@@ -117,6 +117,42 @@ def test_fit_logs_the_contract_keys_and_optimises_the_loss_weights(tmp_path: Pat
         assert float(w.detach()) != 0.0
 
 
+class _LoggedAfterValidation(L.Callback):
+    """Keeps a copy of the logged IoUs and their bests after each validation epoch."""
+
+    def __init__(self) -> None:
+        self.epochs: list[dict[str, float]] = []
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        logged = trainer.callback_metrics
+        self.epochs.append({k: float(v) for k, v in logged.items() if k.startswith("val/iou_")})
+
+
+def test_the_best_iou_keeps_the_best_epoch_per_range_when_a_later_epoch_is_worse(tmp_path: Path) -> None:
+    """Three validation epochs with scripted IoUs: epoch 1 is worse than epoch 0 at 100 and 20 m, better at 50 m;
+    each `val/iou_*_best` is the running maximum of its own range, not the last value or another range's."""
+    module = make_module()
+    scripted = iter(
+        [
+            {"iou_100": 0.60, "iou_50": 0.30, "iou_20": 0.50},
+            {"iou_100": 0.20, "iou_50": 0.45, "iou_20": 0.10},
+            {"iou_100": 0.40, "iou_50": 0.05, "iou_20": 0.70},
+        ]
+    )
+    # the metric's figures are injected; everything from them to the logged bests is the module's own code
+    module.val_iou.compute = lambda: {k: torch.tensor(v) for k, v in next(scripted).items()}
+    seen = _LoggedAfterValidation()
+    trainer = make_trainer(tmp_path, max_epochs=3, limit_train_batches=1, callbacks=[seen])
+    trainer.fit(module, train_dataloaders=loader(2), val_dataloaders=loader(2, seed=1))
+    assert [e["val/iou_100"] for e in seen.epochs] == pytest.approx([0.60, 0.20, 0.40])
+    assert [e["val/iou_100_best"] for e in seen.epochs] == pytest.approx([0.60, 0.60, 0.60])
+    assert [e["val/iou_50_best"] for e in seen.epochs] == pytest.approx([0.30, 0.45, 0.45])
+    assert [e["val/iou_20_best"] for e in seen.epochs] == pytest.approx([0.50, 0.50, 0.70])
+    # the bests live in a persistent buffer, so a resumed run goes on from them
+    assert module.val_best.tolist() == pytest.approx([0.60, 0.45, 0.70])
+    assert "val_best" in module.state_dict()
+
+
 @pytest.mark.parametrize(
     ("switches", "extra"), [({}, 0), ({"paper": True}, 100), ({"scheduler_extra_steps": 7}, 7)]
 )

@@ -49,7 +49,7 @@ def test_train_refuses_a_wrong_type_naming_the_key(
     from bev360.train import train
 
     cfg = compose_fast([override, "data.synthetic={frames: 2}", f"data.root={tmp_path / 'fresh'}"])
-    with pytest.raises(ConfigTypeError) as err:
+    with pytest.raises(ConfigTypeError, match=r"1 config value\(s\)") as err:
         train(cfg)
     assert str(err.value).startswith("the composed train config: 1 config value(s)")
     assert f"\n  {line}\n" in str(err.value)
@@ -80,7 +80,7 @@ def test_every_bad_key_is_listed_with_its_full_path(compose_fast) -> None:
             "trainer.devices=true",
         ]
     )
-    with pytest.raises(ConfigTypeError) as err:
+    with pytest.raises(ConfigTypeError, match="data.batchsize: not a parameter") as err:
         check_config(cfg, source="test")
     assert [x.strip() for x in str(err.value).splitlines()[1:-1]] == [
         "data.image_size: expected Sequence[int] | None, got list [64, 'wide']",
@@ -107,7 +107,7 @@ def test_config_data_fits_as_config_data() -> None:
 def test_a_nested_partial_target_is_checked_on_its_own_not_against_the_parent_hint(compose_fast) -> None:
     # model.sampler is a _partial_ DenseSampler node given to BEVLitModule's `sampler: Callable` parameter
     cfg = compose_fast(["model.sampler.bev_flips=no", "model.lattice_stride=1"])
-    with pytest.raises(ConfigTypeError) as err:
+    with pytest.raises(ConfigTypeError, match="model.sampler.bev_flips: expected bool") as err:
         check_config(cfg, source="test")
     assert [x.strip() for x in str(err.value).splitlines()[1:-1]] == [
         "model.sampler.bev_flips: expected bool, got str 'no'"

@@ -21,7 +21,7 @@ def test_split_lengths_and_indices(root):
     assert [val[i]["index"] for i in range(2)] == [3, 4]
     assert [train[i]["stem"] for i in range(len(train))] == [layout.stem(k) for k in (0, 1, 2, 5, 6)]
     assert val[-1]["stem"] == layout.stem(4)
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match="item 2 out of range for the 'val' split of 2 frames"):
         val[2]
 
 
@@ -179,7 +179,7 @@ def test_corrupt_png_error_names_stem_split_and_file(root):
     victim.write_bytes(victim.read_bytes()[:40])  # truncated PNG
     val = Dur360BEVDataset(root, split="val")  # frames 3, 4
     assert val[0]["stem"] == layout.stem(3)
-    with pytest.raises(FrameLoadError) as info:
+    with pytest.raises(FrameLoadError, match="corrupt") as info:
         val[1]
     err = info.value
     assert (err.stem, err.split, err.path, err.index) == (layout.stem(4), "val", victim, 4)

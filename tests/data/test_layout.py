@@ -15,7 +15,7 @@ def test_stem_and_version_names():
     assert layout.stem(0) == "0000000000"
     assert layout.stem(16406) == "0000016406"
     assert len(layout.stem(10**9 + 5)) == layout.STEM_DIGITS
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="frame number -1 does not fit a 10-digit stem"):
         layout.stem(-1)
     assert [layout.version_prefix(v) for v in layout.VERSIONS] == ["0000", "1000", None]
     assert [layout.split_filename(v) for v in layout.VERSIONS] == [
@@ -38,7 +38,7 @@ def test_layout_paths(tmp_path):
     assert lay.split_path("extended") == tmp_path / "metadata" / "dataset_ext_indices.pkl"
     assert lay.os1_path() == tmp_path / "metadata" / "os1.json"
     assert lay.md5_path() == tmp_path / "md5sums.txt"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="the image folder has no dataformat.txt"):
         lay.dataformat_path("image")
     with pytest.raises(ValueError, match="modality"):
         lay.data_dir("radar")
@@ -143,7 +143,7 @@ def test_lidar_round_trip_and_truncation(tmp_path):
     (tmp_path / "t.bin").write_bytes((tmp_path / "p.bin").read_bytes()[:-4])
     with pytest.raises(DatasetFormatError, match=r"t\.bin.*multiple of 36"):
         layout.read_lidar(tmp_path / "t.bin")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"write_lidar needs \(N, 9\) points.*got \(3, 4\)"):
         layout.write_lidar(tmp_path / "x.bin", np.zeros((3, 4)))
 
 
@@ -163,7 +163,7 @@ def test_timestamps_round_trip(tmp_path):
     layout.write_timestamps(tmp_path / "t.txt", lines)
     assert (tmp_path / "t.txt").read_text().count("\n") == 2
     assert layout.read_timestamps(tmp_path / "t.txt") == lines
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="timestamp 0 contains a line break"):
         layout.write_timestamps(tmp_path / "t.txt", ["a\nb"])
 
 
@@ -171,7 +171,7 @@ def test_dataformat_files_describe_fields(tmp_path):
     for modality, word in (("labels", "yaw"), ("ouster_points", "reflectivity"), ("oxts", "lat")):
         layout.write_dataformat(tmp_path / f"{modality}.txt", modality)
         assert word in (tmp_path / f"{modality}.txt").read_text()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="no dataformat.txt for 'image'"):
         layout.write_dataformat(tmp_path / "i.txt", "image")
 
 
@@ -249,7 +249,7 @@ def test_contiguous_split_bounds():
     train, val = layout.contiguous_split(10, 7, 3)
     np.testing.assert_array_equal(val, [7, 8, 9])
     np.testing.assert_array_equal(train, np.arange(7))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"validation block \[8, 11\) does not fit 10 frames"):
         layout.contiguous_split(10, 8, 3)
 
 
@@ -303,7 +303,7 @@ def test_check_layout_accepts_valid_tree(tmp_path):
 
 
 def test_check_layout_missing_root_mentions_how_to_get_data(tmp_path):
-    with pytest.raises(DatasetLayoutError) as info:
+    with pytest.raises(DatasetLayoutError, match="does not exist or is not a folder") as info:
         layout.check_layout(tmp_path / "nope")
     msg = str(info.value)
     assert "nope" in msg and "python -m bev360.data download" in msg and "python -m bev360.data synth" in msg

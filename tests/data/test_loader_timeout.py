@@ -38,7 +38,7 @@ def test_hung_worker_raises_an_error_naming_data_timeout(tmp_path: Path, train: 
     dm = module(tmp_path, num_workers=1, timeout=0.5)
     loader = dm._loader(SlowFrames(2, delay=30.0), train=train)  # the loader every stage gets
     start = time.monotonic()
-    with pytest.raises(DataLoaderTimeoutError) as info:
+    with pytest.raises(DataLoaderTimeoutError, match="no batch came from the DataLoader workers") as info:
         next(iter(loader))
     assert time.monotonic() - start < 20  # gave up at the limit, did not wait for the worker
     message = str(info.value)

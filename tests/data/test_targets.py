@@ -173,7 +173,7 @@ def test_class_channels():
     assert out["bev_seg"][1, 120, 90] == 1 and out["bev_seg"][1, 80, 110] == 0
     assert out["center"][0, 120, 90] == 0  # centre only from channel 0
     assert rasterize(boxes, classes=[0, 0], num_channels=3)["bev_seg"][1:].sum() == 0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"classes must give one channel per box \(2\), got shape \(1,\)"):
         rasterize(boxes, classes=[0])
 
 
@@ -197,7 +197,7 @@ def test_rasterize_labels_groups_and_ignores_other_classes():
     assert two["bev_seg"][:, 120, 120].sum() == 0  # cyclist ignored
     empty = rasterize_labels([objs[4]])
     assert not any(v.any() for v in empty.values())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="classes must be a non-empty list of distinct groups"):
         rasterize_labels(objs, classes=("vehicle", "vehicle"))
 
 

@@ -1,13 +1,16 @@
-"""What CI may not skip: a test that needs a program skips locally and fails under ``CI=true``; running one test
-node in a child pytest, to test that rule itself. Crafted config nodes for the "files are data" tests."""
+"""What CI may not skip: a test that needs a program or an optional module skips locally and fails under
+``CI=true``; running one test node in a child pytest, to test that rule itself. Crafted config nodes for the
+"files are data" tests."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import subprocess
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -27,6 +30,16 @@ def missing_program(reason: str) -> None:
             f"{reason} (CI=true: a missing program fails the run instead of skipping it)", pytrace=False
         )
     pytest.skip(reason)
+
+
+def require_module(name: str, install: str) -> ModuleType:
+    """Import ``name`` for a test; without it skip locally, or, under ``CI=true``, fail (``install`` says how to get
+    it). The CI-strict counterpart of ``pytest.importorskip``."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        missing_program(f"module {name} is not installed ({err}): {install}")
+        raise AssertionError("unreachable: missing_program skips or fails") from err
 
 
 def run_test_node(node: str, env: Mapping[str, str]) -> subprocess.CompletedProcess:

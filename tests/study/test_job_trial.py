@@ -105,7 +105,7 @@ def test_a_trial_variable_that_names_no_trial_is_refused_naming_it(no_sweep_env,
     url, _ = stored
     no_sweep_env.setenv(STORAGE_ENV, url)
     no_sweep_env.setenv(TRIAL_ENV, value)
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError, match=r"is not <study name>:<trial number>") as err:
         current_trial()  # what TrialPruning calls in a job
     assert str(err.value) == (
         f"$BEV360_SWEEPER_TRIAL={value!r} is not <study name>:<trial number>; the Optuna sweeper sets it for "
@@ -132,7 +132,7 @@ def test_a_trial_the_storage_does_not_run_is_refused_naming_the_variable(
 ):
     url, _ = stored
     env = {TRIAL_ENV: value, **({STORAGE_ENV: url} if storage else {})}
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError, match=r"^\$BEV360_SWEEPER_TRIAL=") as err:
         job_trial(env, optuna.pruners.NopPruner())
     assert str(err.value).startswith(f"$BEV360_SWEEPER_TRIAL={value!r}") and message in str(err.value)
     if value == "s:7":

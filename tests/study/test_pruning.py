@@ -38,6 +38,6 @@ def test_pruning_callback_prunes_a_trial_far_below_the_median():
         callback.on_validation_end(trainer, module)  # sanity checks are not reported
         assert study.trials[-1].intermediate_values == {}
         trainer.sanity_checking = False
-        with pytest.raises(optuna.TrialPruned):
+        with pytest.raises(optuna.TrialPruned, match="pruned at epoch 0"):
             callback.on_validation_end(trainer, module)
     assert study.trials[-1].intermediate_values == {0: pytest.approx(0.01)}

@@ -32,7 +32,7 @@ def test_storage_urls_are_shown_without_their_password():
     assert display_url(url) == "postgresql+psycopg2://bev:***@db.example:5432/optuna"
     assert display_url("journal:logs/s.journal") == "journal:logs/s.journal"
     assert display_url("sqlite:////tmp/s.db") == "sqlite:////tmp/s.db"
-    with pytest.raises(StorageError) as err:  # a server that is not there: the error names it, masked
+    with pytest.raises(StorageError, match=r"bev:\*\*\*@127\.0\.0\.1:1") as err:  # a server that is not there: the error names it, masked
         open_storage("postgresql+psycopg2://bev:s3cr3t-pw@127.0.0.1:1/optuna")
     assert "bev:***@127.0.0.1:1" in str(err.value) and "s3cr3t-pw" not in str(err.value)
 
@@ -64,10 +64,10 @@ def test_the_dashboard_resolves_the_password_in_process_and_names_a_bad_storage(
     assert dashboard.main(["--storage", "sqlite:///${oc.env:BEV360_DB_DIR}/s.db"], serve=False) == 0
     assert f"sqlite:///{db}" in capsys.readouterr().out
     monkeypatch.delenv("BEV360_DB_DIR")
-    with pytest.raises(SystemExit) as unset:
+    with pytest.raises(SystemExit, match="^2$") as unset:
         dashboard.main(["--storage", "sqlite:///${oc.env:BEV360_DB_DIR}/s.db"], serve=False)
     (tmp_path / "bad.db").write_bytes(b"not a database" * 100)
-    with pytest.raises(SystemExit) as corrupt:
+    with pytest.raises(SystemExit, match="^2$") as corrupt:
         dashboard.main(["--storage", f"sqlite:///{tmp_path}/bad.db"], serve=False)
     err = capsys.readouterr().err
     assert unset.value.code == corrupt.value.code == 2
