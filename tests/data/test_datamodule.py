@@ -131,9 +131,32 @@ def test_prepare_data_resumes_partial_tree(tmp_path, fake_generator):
 
 
 def test_bad_arguments(root):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="batch_size must be positive, got 0"):
         Dur360BEVDataModule(root, batch_size=0)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="synthetic must be a mapping .* got int"):
         Dur360BEVDataModule(root, synthetic=5)
     with pytest.raises(RuntimeError, match="setup"):
         Dur360BEVDataModule(root).train_dataloader()
+
+
+def test_the_data_fingerprint_changes_with_the_split_file_and_the_frame_count(tmp_path):
+    a = write_dataset(tmp_path / "a", n_frames=6, val=(4, 2))
+    b = write_dataset(tmp_path / "b", n_frames=6, val=(4, 2))
+    c = write_dataset(tmp_path / "c", n_frames=6, val=(3, 3))  # another split of the same frames
+    d = write_dataset(tmp_path / "d", n_frames=8, val=(4, 2))  # two more frames, the same split pickle
+    fp = {n: Dur360BEVDataModule(r, **TEST_BLOCK).data_fingerprint() for n, r in zip("abcd", (a, b, c, d))}
+    assert fp["a"] == fp["b"] and fp["a"].endswith("/6")
+    assert fp["c"] != fp["a"] and fp["d"] != fp["a"] and fp["d"].endswith("/8")
+
+
+def test_generation_goes_only_into_generate_into(tmp_path, fake_generator):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    dm = Dur360BEVDataModule(mine, synthetic={"frames": 4}, generate_into=tmp_path / "default")
+    with pytest.raises(DatasetLayoutError, match=r"data\.root=.*mine holds no data set.*bev360\.data synth"):
+        dm.prepare_data()
+    assert fake_generator == [] and list(mine.iterdir()) == []
+    Dur360BEVDataModule(
+        tmp_path / "default", synthetic={"frames": 4}, generate_into=tmp_path / "default"
+    ).prepare_data()
+    assert len(fake_generator) == 1
