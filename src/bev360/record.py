@@ -290,7 +290,9 @@ def _is_text(text: str) -> bool:
 
 def _printable(text: str) -> str:
     """``text`` with unpaired surrogates escaped (``\\ud800``), so a message about it can be printed and written."""
-    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+    # Line breaks and other control characters escaped too (``\\n``): an error message stays on one line.
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
 
 
 def _shown(value: Any, limit: int = 80) -> str:
