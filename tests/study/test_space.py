@@ -56,3 +56,58 @@ def test_enqueued_points_are_checked_against_the_space():
         space.check_point({"model.loss.alpha": 1.0}, "enqueue[0]")
     with pytest.raises(SearchSpaceError, match="not one of"):
         space.check_point({"sampler": "sparse"}, "enqueue[0]")
+
+
+def _config():
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create(
+        {
+            "seed": 0,
+            "model": {"loss": {"gamma": 2.0, "alpha": 0.25}, "grid": "${grid}", "ckpt": "???"},
+            "grid": {"rows": 200},
+            "hydra": {"runtime": {"choices": {"backbone": "resnet18", "hydra/launcher": "basic"}}},
+        }
+    )
+    OmegaConf.set_struct(cfg, True)
+    return cfg
+
+
+def test_params_keys_are_checked_against_the_composed_config():
+    from bev360.study import check_keys
+
+    params = {
+        "model.loss.gamma": "interval(0.0, 5.0)",
+        "backbone": "choice(resnet18, efficientnet_b0)",  # a config group
+        "+model.loss.beta": "interval(0.0, 1.0)",  # an append is the user's explicit choice
+        "model.grid.rows": "range(100, 200, 50)",  # under an interpolation: not known until resolved
+        "model.ckpt": "choice(a, b)",  # a missing value is still a key
+    }
+    check_keys(params, ["seed=3", "model.loss.alpha=interval(0.1, 0.5)"], _config())
+
+
+@pytest.mark.parametrize(
+    ("params", "arguments", "needle"),
+    [
+        (
+            {"model.loss.gama": "interval(0.0, 5.0)"},
+            [],
+            r"^hydra\.sweeper\.params: model\.loss\.gama .*model\.loss\.gamma\?",
+        ),
+        (
+            {"model.loss.gamma": "1,2"},
+            ["model.loss.alpah=interval(0.1, 0.5)"],
+            r"^the command line: model\.loss\.alpah .*alpha\?",
+        ),
+        ({"backbon": "choice(resnet18)"}, [], r"backbon is no key of the config; did you mean backbone\?"),
+        ({"seed.value": "1,2"}, [], r"seed\.value is no key"),
+        ({"zzz_nothing_like_it": "1,2"}, [], r"zzz_nothing_like_it is no key of the config; see `python -m"),
+    ],
+)
+def test_a_params_key_that_names_nothing_is_refused_naming_the_nearest_real_one(params, arguments, needle):
+    from bev360.errors import UserError
+    from bev360.study import UnknownParamError, check_keys
+
+    with pytest.raises(UnknownParamError, match=needle) as err:
+        check_keys(params, arguments, _config())
+    assert isinstance(err.value, UserError) and "+" not in str(err.value)

@@ -27,10 +27,18 @@ ENQUEUED = [0.0, 5.0, 2.0, 1.0]  # conf/hparams_search/gamma_optuna.yaml
 
 
 # ----------------------------------------------------------------------------- the sweeper, stand-in task
-def run_study(tmp_path, *overrides, module="helpers.sweeper_task", env=None, study="s", storage=None):
-    """Run ``python -m <module> hparams_search=gamma_optuna`` on a study in tmp_path; returns the process."""
+def run_study(
+    tmp_path,
+    *overrides,
+    module="helpers.sweeper_task",
+    env=None,
+    study="s",
+    storage=None,
+    spec="gamma_optuna",
+):
+    """Run ``python -m <module> hparams_search=<spec>`` on a study in tmp_path; returns the process."""
     storage = storage or f"sqlite:///{tmp_path}/study.db"
-    cmd = [sys.executable, "-m", module, "hparams_search=gamma_optuna", f"paths.log_dir={tmp_path}/logs"]
+    cmd = [sys.executable, "-m", module, f"hparams_search={spec}", f"paths.log_dir={tmp_path}/logs"]
     cmd += [f"hydra.sweeper.storage={storage}", f"hydra.sweeper.study_name={study}", *overrides]
     full_env = {
         **os.environ,
@@ -306,6 +314,25 @@ def test_a_journal_trial_whose_worker_left_no_lease_is_reclaimed_and_rerun(tmp_p
     assert retry.system_attrs["failed_trial"] == orphan.number and retry.params == {"model.loss.gamma": 0.0}
     assert retry.value == pytest.approx(objective(0.0))
     assert not [t for t in trials if t.state == TrialState.RUNNING]
+
+
+def test_a_misspelt_params_key_is_refused_before_the_study_exists(tmp_path):
+    # A study spec of the user's own: the shipped one plus a misspelt searched key, found through hydra.searchpath.
+    spec = tmp_path / "conf" / "hparams_search" / "mine.yaml"
+    spec.parent.mkdir(parents=True)
+    spec.write_text(
+        "# @package _global_\ndefaults:\n  - gamma_optuna\n"
+        "hydra:\n  sweeper:\n    params:\n      model.loss.gama: interval(0.0, 5.0)\n"
+    )
+    proc = run_study(tmp_path, f"hydra.searchpath=[file://{tmp_path / 'conf'}]", *NO_PRUNING, spec="mine")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert (
+        "error: hydra.sweeper.params: model.loss.gama is no key of the config; did you mean model.loss.gamma?"
+        in proc.stderr
+    ), proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "study.db").exists()  # no storage, so no study and no FAIL trial
+    assert not (tmp_path / "logs" / "optuna").exists()
 
 
 def test_bad_override_fails_before_any_trial(tmp_path):

@@ -6,7 +6,7 @@ the tests use the same code. The pruning callback (``bev360.study.pruning``, whi
 imported here, so reading a study stays light.
 """
 
-from bev360.study.space import SearchSpace, SearchSpaceError, hydra_value
+from bev360.study.space import SearchSpace, SearchSpaceError, UnknownParamError, check_keys, hydra_value
 from bev360.study.storage import (
     StorageError,
     default_storage,
@@ -38,7 +38,9 @@ __all__ = [
     "SearchSpace",
     "SearchSpaceError",
     "StorageError",
+    "UnknownParamError",
     "WorkerLease",
+    "check_keys",
     "default_storage",
     "display_url",
     "enqueue_missing",

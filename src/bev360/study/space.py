@@ -3,16 +3,22 @@
 ``params`` maps an override key to ``interval(a, b)`` (float, or int when both ends are ints), ``range(a, b[,
 step])`` (the values a, a + step, … up to b inclusive), ``choice(x, y, …)`` or ``x,y,…`` (categorical), each with
 an optional ``tag(log, …)`` for a log scale; a plain value fixes the key for every trial.
+
+Every key is checked against the composed config before the study is created (:func:`check_keys`): a key that
+names nothing there (and is no ``+key`` append) is refused naming the nearest real key, instead of failing each
+trial that tries it.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import optuna
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.distributions import (
     BaseDistribution,
     CategoricalDistribution,
@@ -20,9 +26,85 @@ from optuna.distributions import (
     IntDistribution,
 )
 
+from bev360.errors import UserError
 
-class SearchSpaceError(ValueError):
+
+class SearchSpaceError(UserError, ValueError):
     """A search-space entry that cannot be used; the message names the key and the fix."""
+
+
+class UnknownParamError(SearchSpaceError):
+    """A ``params`` key (or a swept command-line key) that names nothing in the composed config."""
+
+
+def check_keys(params: Mapping[str, Any] | None, arguments: Sequence[str], config: DictConfig) -> None:
+    """Refuse a ``hydra.sweeper.params`` key, or a swept key of the command line, that is neither a key of the
+    composed ``config`` nor a config group (``hydra.runtime.choices``), unless it is added (``+key``, ``++key``).
+
+    Raises :class:`UnknownParamError` naming the key and the nearest real one; called before the study exists, so
+    a misspelt key creates no study and no FAIL trial.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+
+    parser = OverridesParser.create()
+    entries = [
+        ("hydra.sweeper.params", f"{key}={_param_text(key, value)}") for key, value in (params or {}).items()
+    ]
+    entries += [("the command line", arg) for arg in arguments]
+    choices = OmegaConf.select(config, "hydra.runtime.choices", default=None, throw_on_missing=False)
+    groups = set(choices.keys()) if isinstance(choices, DictConfig) else set()
+    known: list[str] | None = None
+    for where, line in entries:
+        try:
+            (override,) = parser.parse_overrides([line])
+        except Exception:  # SearchSpace.parse reports it, naming the override
+            continue
+        if where == "the command line" and not override.is_sweep_override():
+            continue  # Hydra composed the config with it: it exists
+        key = override.key_or_group
+        if (
+            override.type in (OverrideType.ADD, OverrideType.FORCE_ADD)
+            or key in groups
+            or _has_key(config, key)
+        ):
+            continue
+        known = known if known is not None else [*_config_keys(config), *sorted(groups)]
+        near = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]}?" if near else "see `python -m bev360.train --cfg job` for the keys"
+        raise UnknownParamError(
+            f"{where}: {key} is no key of the config; {hint} (no study was created or changed)"
+        )
+
+
+def _has_key(node: Any, key: str) -> bool:
+    """Whether the dotted ``key`` is in the config ``node``, read without resolving anything (a missing value or a
+    key under an interpolation counts as there: what it will hold is not known yet)."""
+    for part in key.split("."):
+        if node._is_missing() or node._is_none() or node._is_interpolation():
+            return True
+        if isinstance(node, DictConfig):
+            if part not in node.keys():
+                return False
+            node = node._get_node(part)
+        elif isinstance(node, ListConfig):
+            if not part.isdigit() or int(part) >= len(node):
+                return False
+            node = node._get_node(int(part))
+        else:
+            return False  # a plain value has no keys under it
+    return True
+
+
+def _config_keys(node: Any, prefix: str = "") -> list[str]:
+    """Every dotted key of the mappings in ``node``, unresolved."""
+    if not isinstance(node, DictConfig) or node._is_missing() or node._is_none() or node._is_interpolation():
+        return []
+    out = []
+    for key in node.keys():
+        path = f"{prefix}{key}"
+        out += [path, *_config_keys(node._get_node(key), f"{path}.")]
+    return out
 
 
 def hydra_value(value: Any) -> str:

@@ -221,22 +221,26 @@ class OptunaSweeper(Sweeper):
     def sweep(self, arguments: list[str]) -> list[dict[str, Any]]:
         """Run trials until the study holds ``n_trials`` finished ones (or timeout / too many failures).
 
-        A storage that cannot be read ends the process with its error on stderr and exit status 2.
+        A storage that cannot be read, or a search space that names no key of the config, ends the process with its
+        error on stderr and exit status 2.
         """
+        from bev360.errors import UserError
         from bev360.study import StorageError, storage_errors
 
         try:
             with storage_errors(self._storage_url()):
                 return self._sweep(arguments)
-        except StorageError as err:
-            # Bad input, not a bug: one line that names the storage, no traceback (Hydra would print one).
+        except (StorageError, UserError) as err:
+            # Bad input, not a bug: one line that names the storage or key, no traceback (Hydra would print one).
             print(f"error: {err}", file=sys.stderr, flush=True)
             raise SystemExit(2) from None
 
     def _sweep(self, arguments: list[str]) -> list[dict[str, Any]]:
-        from bev360.study import SearchSpace, finished_trials, print_study
+        from bev360.study import SearchSpace, check_keys, finished_trials, print_study
 
         space = SearchSpace.parse(self.params, arguments)
+        assert self.config is not None
+        check_keys(self.params, arguments, self.config)  # before the study (and its storage) exists
         enqueue = [space.check_point(p, f"hydra.sweeper.enqueue[{i}]") for i, p in enumerate(self.enqueue)]
         if self.seeds is not None:
             self._check_seeds(space)
