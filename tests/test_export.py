@@ -160,7 +160,7 @@ def test_parity_failure_exits_non_zero_names_the_delta_and_leaves_nothing(
     monkeypatch.setattr(exporter, "reference_outputs", perturbed)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "out" / "model.pt2"
-    with pytest.raises(SystemExit) as exit_info:
+    with pytest.raises(SystemExit, match="^2$") as exit_info:
         run_cli(monkeypatch, f"ckpt_path={dense_ckpt}", "format=torch_export", f"out={out}")
     assert exit_info.value.code == 2
     err = capsys.readouterr().err

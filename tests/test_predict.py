@@ -552,7 +552,7 @@ def test_a_frame_of_the_wrong_aspect_ratio_is_an_error_naming_it_and_the_layouts
     w, h = size
     bad = folder / "square.png"
     layout.write_image(bad, np.full((h, w, 3), 128, np.uint8))
-    with pytest.raises(FrameShapeError) as err:
+    with pytest.raises(FrameShapeError, match="square.png") as err:
         run_predict(folder, f"input_format={input_format}")
     text = str(err.value)
     assert str(bad) in text and f"{w} × {h} (W × H)" in text
@@ -580,7 +580,7 @@ def test_two_images_with_one_stem_are_refused(
 
 
 def test_bad_options_are_refused_naming_each(run_predict: PredictFn, raw_frames: Path) -> None:
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError, match="device=tpu") as err:
         run_predict(
             raw_frames, "device=tpu", "threshold=1.5", "batch_size=0", "stride=0", "input_format=cubemap"
         )
@@ -620,7 +620,7 @@ def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
     assert not marker.exists()
     assert not [p for p in out.rglob("*") if p.suffix in (".npz", ".png", ".mp4", ".json")]
     assert not any(cwd.iterdir())
-    with pytest.raises(UnregisteredTargetError):
+    with pytest.raises(UnregisteredTargetError, match="not registered"):
         load_model(crafted)
 
 

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from bev360.data.images import raw_to_upright, upright_to_raw
+from helpers.ci import require_module
 
 
 def _raw(h=4, c=3):
@@ -21,7 +22,7 @@ def test_left_square_turns_clockwise_right_counter_clockwise():
 
 
 def test_matches_opencv_rotations():
-    cv2 = pytest.importorskip("cv2")
+    cv2 = require_module("cv2", "pip install opencv-python-headless (a bev360 dependency)")
     raw = np.random.default_rng(0).integers(0, 255, size=(6, 12, 3), dtype=np.uint8)
     expected = np.concatenate(
         (
@@ -59,7 +60,7 @@ def test_rejects_non_2_to_1_frames():
         raw_to_upright(np.zeros((4, 9, 3)))
     with pytest.raises(ValueError, match="twice as wide"):
         raw_to_upright(torch.zeros(3, 4, 4))
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="expected a numpy array or torch tensor, got list"):
         raw_to_upright([[0, 0]])
 
 
