@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import base64
 import fnmatch
+import html
 import json
 import re
 import shutil
 import statistics
 import subprocess
 import sys
+import warnings
 from html.parser import HTMLParser
 from importlib import resources
 from pathlib import Path
@@ -340,6 +342,12 @@ def test_two_records_with_the_same_seed_warn_and_count_once(tmp_path):
     assert str(first) in table.duplicates[0]["reason"] and str(other) not in table.duplicates[0]["reason"]
     with pytest.warns(R.ReportWarning, match="counted once"):
         assert R.efficiency_table(runs)[0]["runs"] == 2
+    # The page builds the table once: one warning, and the repeat listed among the page's issues.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        page = R.render_html(runs, [], tmp_path / "index.html").read_text()
+    assert len([w for w in caught if issubclass(w.category, R.ReportWarning)]) == 1
+    assert html.escape(str(again)) in page and "same configuration and seed 3" in page
 
 
 def test_a_loss_of_a_new_name_gets_its_own_row(tmp_path):
@@ -388,7 +396,7 @@ def test_cli_without_any_readable_record_is_one_error_line_and_exit_2(tmp_path, 
         fx.write_malformed(runs)
     elif case == "empty folder":
         runs.mkdir()
-    with pytest.raises(SystemExit) as exit_:
+    with pytest.raises(SystemExit, match="^2$") as exit_:
         main(
             [
                 str(runs if case != "missing folder" else tmp_path / "nowhere"),

@@ -236,7 +236,8 @@ def render_html(
     out = Path(out)
     issue_list: list[dict[str, Any]] = [dict(i) for i in issues]
     records = unique_records(runs, trials)
-    table = gamma_table(records)
+    table = gamma_table(records)  # built once: it warns once for each repeated seed, which the page lists too
+    issue_list += [dict(d) for d in table.duplicates]
     top = best_runs(records, top_k)
     top_ids = {id(r) for r in top}
     pictures = _pictures(top + [r for r in records if id(r) not in top_ids], max_pictures, issue_list)
@@ -267,7 +268,7 @@ def render_html(
             gamma_table=gamma_table_html(table) if records else None,
             stages_table=stages_table_html(table) if records else None,
             efficiency_plot=efficiency_plot_svg(records) if records else None,
-            efficiency_rows=efficiency_table(records),
+            efficiency_rows=efficiency_table(records, table),
             top_k=top_k,
             best=[dict(r, where=_where(r)) for r in top],
             trials=[dict(r, where=_where(r)) for r in trials],
