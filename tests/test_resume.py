@@ -482,7 +482,7 @@ def test_signal_stops_at_a_step_boundary_and_the_checkpoint_resumes_exactly(
 ) -> None:
     before = signal.getsignal(signal.SIGINT)
     interrupt = InterruptCheckpoint()
-    with pytest.raises(StopRequested) as info:
+    with pytest.raises(StopRequested, match=r"^SIGINT at step \d+$") as info:
         boring_fit(tmp_path, interrupt, SignalAtBatch(batch))
     stopped = info.value.interrupted
     last = tmp_path / "checkpoints" / "last.ckpt"
@@ -503,7 +503,7 @@ def test_signal_stops_at_a_step_boundary_and_the_checkpoint_resumes_exactly(
 
 def test_signal_inside_an_accumulation_window_stops_at_the_windows_step(tmp_path: Path) -> None:
     # 2 batches a step: a signal during batch 3 (the first of step 2's window) stops after batch 4, at step 2
-    with pytest.raises(StopRequested) as info:
+    with pytest.raises(StopRequested, match="^SIGTERM at step 2$") as info:
         boring_fit(tmp_path, InterruptCheckpoint(), SignalAtBatch(2, signal.SIGTERM), accumulate=2)
     assert (info.value.interrupted.step, info.value.interrupted.exit_status) == (2, 143)
     assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 2
@@ -517,7 +517,7 @@ def test_second_ctrl_c_stops_at_once_without_saving(tmp_path: Path) -> None:
 
 
 def test_signal_during_the_last_epochs_end_stops_before_the_test(tmp_path: Path) -> None:
-    with pytest.raises(StopRequested) as info:
+    with pytest.raises(StopRequested, match="^SIGINT at step 16$") as info:
         boring_fit(tmp_path, InterruptCheckpoint(), SignalAtBatch(15))
     stopped = info.value.interrupted
     assert stopped.training_done and stopped.step == 16
