@@ -3,15 +3,24 @@
 Files are written to a temporary name and renamed into place, so a frame file that exists is complete; a
 rerun renders only the frames whose files are missing or incomplete, after checking that the frames already
 there come from the same seed, size and renderer.
+
+One writer at a time: ``generate`` holds an exclusive lock on ``<root>/.bev360-synth.lock`` (``write_lock``) for
+the whole write, so a second writer started on the same folder is refused (``SynthLockError``) instead of mixing
+its frames with the first one's. The kernel drops the lock when its writer dies, however it dies; the file it
+leaves behind (holding the dead writer's pid) is taken over by the next writer, with a warning, which finishes
+the set.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import logging
 import multiprocessing
 import os
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -40,6 +49,9 @@ __all__ = [
     "DEFAULT_ROOT",
     "DEFAULT_FRAMES",
     "VAL_START_FRACTION",
+    "LOCK_FILE",
+    "SynthLockError",
+    "write_lock",
     "generate",
     "ensure_default",
     "is_complete",
@@ -56,6 +68,67 @@ VAL_START_FRACTION = 0.70
 
 
 _TMP_PREFIX = ".tmp-"
+
+#: The lock file of a set being written, in its root; it holds the writer's pid and goes when the write ends.
+LOCK_FILE = ".bev360-synth.lock"
+
+log = logging.getLogger(__name__)
+
+
+class SynthLockError(DatasetLayoutError):
+    """Another process is writing a synthetic set into the same folder."""
+
+
+def _lock_pid(fd: int) -> int | None:
+    os.lseek(fd, 0, os.SEEK_SET)
+    text = os.read(fd, 32).decode("ascii", "replace").strip()
+    return int(text) if text.isdigit() else None
+
+
+@contextlib.contextmanager
+def write_lock(root: str | Path) -> Iterator[Path]:
+    """Hold the exclusive write lock of the set in ``root`` (created) for the block; yields the lock file.
+
+    Raises :class:`SynthLockError` naming the folder, the lock and the writer's pid when another process holds
+    it. A lock file nobody holds (its writer died) is taken over with a warning naming that writer's pid.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_FILE
+    while True:
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_pid(fd)
+            os.close(fd)
+            raise SynthLockError(
+                f"{root} is being written by another synth process (pid {holder or 'unknown'}, lock {path}); "
+                "wait for it to finish, or write into another --out folder",
+                hint=False,
+            ) from None
+        # The writer that held it may have removed the file between our open and our lock: hold the live one.
+        try:
+            live = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            live = False
+        if live:
+            break
+        os.close(fd)
+    try:
+        previous = _lock_pid(fd)
+        if previous is not None:
+            log.warning(
+                f"{path}: taking over the lock of synth process {previous}, which is gone (its write was "
+                "interrupted); this write finishes the set"
+            )
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield path
+    finally:
+        path.unlink(missing_ok=True)  # before the lock goes: a writer waiting on this file sees it replaced
+        os.close(fd)
 
 
 def _atomic(path: Path, write: Callable[..., object], *args: object) -> None:
@@ -258,42 +331,50 @@ def generate(
         raise ValueError(f"workers must be >= 1, got {workers}")
     root = Path(out)
     tree = layout.Layout(root)
-    _check_existing(tree, frames, seed, lidar, image_size)
-    for modality in layout.MODALITIES:  # leftovers of an interrupted run
-        folder = tree.data_dir(modality)
-        if folder.is_dir():
-            for p in folder.glob(f"{_TMP_PREFIX}*"):
-                p.unlink()
-    os1 = layout.default_os1_metadata()
-    n_points = int(os1["data_format"]["pixels_per_column"]) * int(os1["data_format"]["columns_per_frame"])
-    jobs = []
-    for i in range(frames):
-        missing = _frame_missing(tree, layout.stem(i), lidar, image_size, n_points)
-        if missing:
-            jobs.append((str(root), seed, i, image_size, tuple(missing), os1))
-    with _frame_progress(enabled=progress and bool(jobs)) as bar:
-        task = bar.add_task("synth", total=len(jobs))
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                _write_frame(*job)
-                bar.advance(task)
-        else:
-            # spawn: a forked child of a process that already ran torch ops can deadlock in its thread pool.
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init) as pool:
-                # The workers only render and write; the parent advances the one bar as their frames land.
-                for _ in pool.imap_unordered(_star_write_frame, jobs):
+    with write_lock(root) as lock:
+        _check_existing(tree, frames, seed, lidar, image_size)
+        for modality in layout.MODALITIES:  # leftovers of an interrupted run
+            folder = tree.data_dir(modality)
+            if folder.is_dir():
+                for p in folder.glob(f"{_TMP_PREFIX}*"):
+                    p.unlink()
+        os1 = layout.default_os1_metadata()
+        n_points = int(os1["data_format"]["pixels_per_column"]) * int(os1["data_format"]["columns_per_frame"])
+        jobs = []
+        for i in range(frames):
+            missing = _frame_missing(tree, layout.stem(i), lidar, image_size, n_points)
+            if missing:
+                jobs.append((str(root), seed, i, image_size, tuple(missing), os1))
+        with _frame_progress(enabled=progress and bool(jobs)) as bar:
+            task = bar.add_task("synth", total=len(jobs))
+            if workers == 1 or len(jobs) <= 1:
+                for job in jobs:
+                    _write_frame(*job)
                     bar.advance(task)
+            else:
+                # spawn: a forked child of a process that already ran torch ops can deadlock in its thread pool.
+                ctx = multiprocessing.get_context("spawn")
+                with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init) as pool:
+                    # The workers only render and write; the parent advances the one bar as their frames land.
+                    for _ in pool.imap_unordered(_star_write_frame, jobs):
+                        bar.advance(task)
 
-    modalities = ["image", "labels", "oxts"] + (["ouster_points"] if lidar else [])
-    for modality in modalities:
-        _atomic(tree.timestamps_path(modality), layout.write_timestamps, _timestamps(frames, modality))
-        if modality != "image":
-            _atomic(tree.dataformat_path(modality), layout.write_dataformat, modality)
-    train, test = layout.contiguous_split(frames, *_val_block(frames, val_fraction))
-    _atomic(tree.split_path("initial"), layout.write_split, train, test)
-    _atomic(tree.os1_path(), layout.write_os1, os1)
-    layout.write_md5sums(root.resolve())  # absolute: the md5 list is written relative to it
+        modalities = ["image", "labels", "oxts"] + (["ouster_points"] if lidar else [])
+        for modality in modalities:
+            _atomic(tree.timestamps_path(modality), layout.write_timestamps, _timestamps(frames, modality))
+            if modality != "image":
+                _atomic(tree.dataformat_path(modality), layout.write_dataformat, modality)
+        train, test = layout.contiguous_split(frames, *_val_block(frames, val_fraction))
+        _atomic(tree.split_path("initial"), layout.write_split, train, test)
+        _atomic(tree.os1_path(), layout.write_os1, os1)
+        # Absolute: the md5 list is written relative to it. The lock file is no part of the set.
+        resolved = root.resolve()
+        files = [
+            p
+            for p in resolved.rglob("*")
+            if p.is_file() and p.name != lock.name and p != layout.Layout(resolved).md5_path()
+        ]
+        layout.write_md5sums(resolved, files)
     return root
 
 
