@@ -135,13 +135,24 @@ class SearchSpace:
         try:
             parsed = parser.parse_overrides([*lines, *arguments])
         except Exception as err:  # Hydra's OverrideParseException names the bad override
-            raise SearchSpaceError(f"hydra.sweeper.params: {err}") from err
+            # Its message spans lines (override, cause, a link): joined, so the error stays one line.
+            text = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+            raise SearchSpaceError(f"hydra.sweeper.params: {text}") from err
         distributions: dict[str, BaseDistribution] = {}
         fixed: list[str] = []
         for override in parsed:
             key = override.get_key_element()
             if override.is_sweep_override():
-                distributions[key] = _distribution(key, override)
+                try:
+                    distributions[key] = _distribution(key, override)
+                except SearchSpaceError:
+                    raise
+                # Optuna's own checks, e.g. a step too fine to count (decimal.InvalidOperation, an ArithmeticError)
+                except (ValueError, ArithmeticError) as err:
+                    raise SearchSpaceError(
+                        f"{key}: {override.input_line!r} is no distribution Optuna can sample "
+                        f"({type(err).__name__}: {err})"
+                    ) from err
             else:
                 distributions.pop(key, None)  # a plain value on the command line fixes a searched key
                 assert override.input_line is not None  # parse_overrides keeps every override's text
@@ -231,8 +242,10 @@ def _distribution(key: str, override: Any) -> BaseDistribution:
     if isinstance(sweep, RangeSweep):
         start, stop, step = sweep.start, sweep.stop, sweep.step
         assert start is not None and stop is not None  # the parser sets both ends of a range
-        if step is None or step <= 0 or stop < start:
-            raise SearchSpaceError(f"{key}: range({start}, {stop}, {step}) needs start <= stop and step > 0")
+        if step is None or not all(map(math.isfinite, (start, stop, step))) or step <= 0 or stop < start:
+            raise SearchSpaceError(
+                f"{key}: range({start}, {stop}, {step}) needs finite numbers with start <= stop and step > 0"
+            )
         if log:
             raise SearchSpaceError(f"{key}: a range has a step, which Optuna cannot combine with a log scale")
         if isinstance(start, int) and isinstance(stop, int) and isinstance(step, int):
