@@ -3,14 +3,14 @@ or one that waits for a signal mid-epoch: ``python -m helpers.kill_at pause STEP
 
 ``KillAtStep(step)`` kills its own process at the start of the first training batch after optimizer step
 ``step``, i.e. once every checkpoint of that step has been written (ModelCheckpoint saves in
-``on_train_batch_end``, before the next batch starts). Run as a module (``PYTHONPATH=tests``) it registers itself
-as a config target and runs the real ``bev360.train`` entry point with ``+callbacks.killer`` added, so the killed
-run is the CLI run in every other respect.
+``on_train_batch_end``, before the next batch starts). Run as a module (``PYTHONPATH=tests``) it runs the real
+``bev360.train`` command line with the callback added to the configured ones, so the killed run is the CLI run in
+every other respect.
 
 ``PauseAtStep(step)`` prints ``PAUSE_MARKER`` and the step at the start of the first training batch after optimizer
 step ``step`` and waits there until the run's ``InterruptCheckpoint`` has received a signal, so a test can send
-SIGINT or SIGTERM at a known step without timing anything. In ``pause`` mode the callback is added in code, not as an
-override, so the run's overrides (and the resume command it prints) are exactly those given.
+SIGINT or SIGTERM at a known step without timing anything. The callback is added in code, not as an override, so the
+run's overrides (and the resume command it prints) are exactly those given.
 """
 
 from __future__ import annotations
@@ -70,35 +70,21 @@ class PauseAtStep(L.Callback):
             time.sleep(0.05)
 
 
-def pause(argv: list[str]) -> None:
-    """Run ``bev360.train``'s command line (``argv[1:]``) with ``PauseAtStep(argv[0])`` among its callbacks."""
+def main(argv: list[str]) -> None:
+    """Run ``bev360.train``'s command line (``argv[1:]``) with ``KillAtStep(argv[0])``, or ``pause`` (``PauseAtStep``).
+
+    The callback is added in code, not as a config override: the checkpoints keep the run's own config, which a
+    plain ``python -m bev360.train ckpt_path=last`` resumes (it would refuse a ``_target_`` it has not registered).
+    """
     from bev360 import train as train_module
 
+    mode = PauseAtStep if argv and argv[0] == "pause" else KillAtStep
+    argv = argv[1:] if mode is PauseAtStep else argv
     step, overrides = int(argv[0]), argv[1:]
     build = train_module.instantiate_callbacks
-    train_module.instantiate_callbacks = lambda cfg: [*build(cfg), PauseAtStep(step)]  # type: ignore[assignment]
+    train_module.instantiate_callbacks = lambda cfg: [*build(cfg), mode(step)]  # type: ignore[assignment]
     sys.argv = [sys.argv[0], *overrides]
     train_module.cli(overrides)
-
-
-def main(argv: list[str]) -> None:
-    """Register ``KillAtStep`` and run ``bev360.train`` with it killing at step ``argv[0]``."""
-    from bev360 import registry
-    from bev360 import train as train_module
-    from bev360.runs import null_group_overrides
-
-    if argv and argv[0] == "pause":
-        pause(argv[1:])
-        return
-    target = registry.register("helpers.kill_at.KillAtStep")  # the importable path, also under `-m`
-    step, overrides = argv[0], argv[1:]
-    sys.argv = [
-        sys.argv[0],
-        *null_group_overrides(overrides),
-        f"+callbacks.killer._target_={target}",
-        f"+callbacks.killer.step={step}",
-    ]
-    train_module.main()
 
 
 if __name__ == "__main__":
