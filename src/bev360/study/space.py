@@ -53,7 +53,7 @@ def check_keys(params: Mapping[str, Any] | None, arguments: Sequence[str], confi
     ]
     entries += [("the command line", arg) for arg in arguments]
     choices = OmegaConf.select(config, "hydra.runtime.choices", default=None, throw_on_missing=False)
-    groups = set(choices.keys()) if isinstance(choices, DictConfig) else set()
+    groups = {str(k) for k in choices.keys()} if isinstance(choices, DictConfig) else set()
     known: list[str] | None = None
     for where, line in entries:
         try:
@@ -102,7 +102,7 @@ def _config_keys(node: Any, prefix: str = "") -> list[str]:
         return []
     out = []
     for key in node.keys():
-        path = f"{prefix}{key}"
+        path = f"{prefix}{key!s}"
         out += [path, *_config_keys(node._get_node(key), f"{path}.")]
     return out
 
