@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ import lightning as L
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from bev360.cli import check_device, hydra_command
 from bev360.config import check_config
 from bev360.errors import ConfigKeyError
 from bev360.lit_module import CONFIG_KEY, BEVLitModule
@@ -27,7 +27,6 @@ from bev360.runs import (
     instantiate_callbacks,
     instantiate_loggers,
     model_fields,
-    null_group_overrides,
     plain,
     print_summary,
     read_checkpoint,
@@ -180,5 +179,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    sys.argv = null_group_overrides(sys.argv)
-    main()
+    hydra_command(main, "eval", checks=(check_device,))

@@ -54,6 +54,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
+from bev360.cli import hydra_command
 from bev360.config import CONFIG_DIR
 from bev360.inference import LoadedModel, load_model
 from bev360.models.net import BEVNet
@@ -405,8 +406,8 @@ def export_model(
             )
     elif out.is_dir():
         raise ExportError(f"out={out} is a folder; format={fmt} writes one file (e.g. out=model.onnx)")
-    token = _hub_token() if opts.repo_id else None  # before anything is written
     _check_writable(out)
+    token = _hub_token() if opts.repo_id else None  # before anything is written
     frames, frames_from = parity_frames(loaded, opts.frames)
 
     new_dirs = [d for d in (out.parent, *out.parent.parents) if not d.exists()]  # removed again on failure
@@ -503,7 +504,6 @@ def _move_into_place(tmp: Path, out: Path) -> None:
         os.replace(tmp, out)
 
 
-def _remove(path: Path) -> None:
 def _check_writable(out: Path) -> None:
     """Refuse an ``out`` whose folder (or, an existing hf folder, itself) cannot take new files, naming ``out``:
     the write would otherwise fail late, on a hidden temporary name. Probed with a real file, as permissions
@@ -526,6 +526,7 @@ def _check_writable(out: Path) -> None:
         os.unlink(probe)
 
 
+def _remove(path: Path) -> None:
     if path.is_dir():
         shutil.rmtree(path, ignore_errors=True)
     else:
@@ -604,4 +605,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    hydra_command(main, "export", extra_errors=(ExportError,))

@@ -64,7 +64,9 @@ def task_wrapper(task: F) -> F:
         try:
             return task(cfg, *args, **kwargs)
         except _user_error_types() as err:  # bad input: its message says it all (see user_errors)
-            log.error(f"task failed: {type(err).__name__}: {err}")
+            # a single run prints it once, as its `error:` line; a sweep's log keeps each job's
+            if in_multirun():
+                log.error(f"task failed: {type(err).__name__}: {err}")
             raise
         except Exception:
             log.exception("task failed")
@@ -83,26 +85,46 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
     from bev360.config import ConfigTypeError
     from bev360.data.errors import DatasetLayoutError
     from bev360.data.frames import InputError
+    from bev360.errors import UserError
     from bev360.models.hub import PretrainedFormatError
     from bev360.record import RecordError
     from bev360.registry import UnregisteredTargetError
 
-    return (FileNotFoundError, UnregisteredTargetError, PretrainedFormatError, InputError, ConfigTypeError,
-            DatasetLayoutError, RecordError)  # fmt: skip
+    return (UserError, FileNotFoundError, UnregisteredTargetError, PretrainedFormatError, InputError,
+            ConfigTypeError, DatasetLayoutError, RecordError)  # fmt: skip
+
+
+def in_multirun() -> bool:
+    """True inside a job of a Hydra multirun (a sweep, an Optuna study), whose sweeper records each job's error."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return False
+    return HydraConfig.get().mode == RunMode.MULTIRUN
 
 
 @contextlib.contextmanager
 def user_errors(extra: tuple[type[BaseException], ...] = ()) -> Iterator[None]:
     """Around a command's entry point: bad input ends the process with one line on stderr and exit status 2.
 
-    The line is ``error: <ExceptionName>: <message>`` (the messages name the file or key and the fix); a
-    traceback would only hide it. Anything else (a bug) propagates, traceback and all.
+    The line is ``error: <ErrorClass>: <message>`` (the messages name the file or key and the fix); a traceback would only hide
+    it. Anything else (a bug) propagates, traceback and all. Inside a multirun job the error is raised as it is,
+    so the sweeper records that job as failed and goes on.
     """
     try:
         yield
     except _user_error_types() + extra as err:
-        print(f"error: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        if in_multirun():
+            raise
+        print(f"error: {one_line_message(err)}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
+
+
+def one_line_message(err: BaseException) -> str:
+    """``<ErrorClass>: <message>`` on one line (a ``KeyError``'s message without its quotes)."""
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    return f"{type(err).__name__}: {' '.join(text.split())}"
 
 
 def _finish_wandb() -> None:

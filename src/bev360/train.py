@@ -245,8 +245,10 @@ def run_summary(
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    """Hydra entry point; returns ``cfg.optimized_metric`` for sweepers."""
-    metrics, _ = train(cfg)
+    """Hydra entry point; returns ``cfg.optimized_metric`` for sweepers. Bad input is one line and exit 2 (a
+    multirun job raises it instead, for its sweeper to record)."""
+    with user_errors():
+        metrics, _ = train(cfg)
     name = cfg.get("optimized_metric")
     if not name:
         return None
