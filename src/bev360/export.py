@@ -56,6 +56,7 @@ from torch import Tensor, nn
 
 from bev360.cli import hydra_command
 from bev360.config import CONFIG_DIR
+from bev360.errors import UserError
 from bev360.inference import LoadedModel, load_model
 from bev360.models.net import BEVNet
 from bev360.runs import user_errors
@@ -83,7 +84,7 @@ RECORD_SUFFIX = ".export.json"
 Runner = Callable[[Tensor], Sequence[np.ndarray]]
 
 
-class ExportError(RuntimeError):
+class ExportError(UserError, RuntimeError):
     """An export that cannot be done as asked (bad option, unusable frames, missing token); nothing was written."""
 
 

@@ -49,6 +49,7 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from omegaconf import DictConfig, OmegaConf
 
+from bev360.cli import hydra_command
 from bev360.config import check_config
 from bev360.data.frames import (
     INPUT_FORMATS,
@@ -628,4 +629,4 @@ if __name__ == "__main__":
     if problems := command_line_problems(sys.argv):
         print("\n".join(f"error: {p}" for p in problems), file=sys.stderr)
         sys.exit(2)
-    main()
+    hydra_command(main, "predict", extra_errors=(OutputError,))

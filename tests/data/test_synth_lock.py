@@ -51,7 +51,7 @@ def test_a_second_writer_is_refused_and_a_dead_writers_lock_is_taken_over(tmp_pa
     try:
         assert holder.stdout is not None and holder.stdout.readline() == "held\n"
         second = synth(root, seed=1)
-        assert second.returncode != 0
+        assert second.returncode == 2, second.stderr
         lines = second.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in second.stderr, second.stderr
         assert (

@@ -277,7 +277,7 @@ def _check_existing(
         if stored is None or not np.array_equal(stored, raw):
             raise DatasetLayoutError(
                 f"{path} was not generated with seed={seed}, image_size={tuple(image_size)} by this renderer; "
-                f"regenerate into a new --out folder (or delete {root})",
+                f"regenerate into a new --out folder",
                 root,
                 hint=False,
             )
