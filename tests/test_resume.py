@@ -420,7 +420,8 @@ class StatefulBoring(BoringModel):
     """BoringModel on a loader that keeps its place in checkpoints, as the project's does."""
 
     def train_dataloader(self) -> StatefulDataLoader:
-        data = torch.randn(16, 32, generator=torch.Generator().manual_seed(0))  # the same 16 rows in every fit
+        # the same 16 rows in every fit
+        data = torch.randn(16, 32, generator=torch.Generator().manual_seed(0))
         return StatefulDataLoader(list(data), batch_size=2)
 
 

@@ -140,9 +140,7 @@ def check_overrides(overrides: Sequence[str], cfg: DictConfig, base: DictConfig 
         if key in groups or override.package is not None:
             continue  # a config group (`+experiment=x`): Hydra checked the option exists
         if added_key_problem(key, base):
-            raise unknown_key_error(
-                key, known, override.value() if not override.is_sweep_override() else None
-            )
+            raise unknown_key_error(key, known, override.get_value_element_as_str())
 
 
 def _group_names(cfg: DictConfig) -> set[str]:

@@ -32,7 +32,8 @@ def test_storage_urls_are_shown_without_their_password():
     assert display_url(url) == "postgresql+psycopg2://bev:***@db.example:5432/optuna"
     assert display_url("journal:logs/s.journal") == "journal:logs/s.journal"
     assert display_url("sqlite:////tmp/s.db") == "sqlite:////tmp/s.db"
-    with pytest.raises(StorageError, match=r"bev:\*\*\*@127\.0\.0\.1:1") as err:  # a server that is not there: the error names it, masked
+    # a server that is not there: the error names it, masked
+    with pytest.raises(StorageError, match=r"bev:\*\*\*@127\.0\.0\.1:1") as err:
         open_storage("postgresql+psycopg2://bev:s3cr3t-pw@127.0.0.1:1/optuna")
     assert "bev:***@127.0.0.1:1" in str(err.value) and "s3cr3t-pw" not in str(err.value)
 
