@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import json
+import math
+import time
 from pathlib import Path
 
 import pytest
@@ -39,26 +41,89 @@ def test_run_bench_counts_without_timing() -> None:
     json.dumps(res)  # serialisable
 
 
-@pytest.mark.slow
-def test_run_bench_with_timing_fp32_and_bf16() -> None:
-    res = run_bench(_net(), image_size=(32, 64), batch=2, device="cpu", repeats=1, warmup=0, timing=True)
+class FakeClock:
+    """``time.perf_counter`` for bench: each call moves the clock on by the next of ``steps`` seconds."""
+
+    def __init__(self, steps: list[float]) -> None:
+        self.steps = list(steps)
+        self.now = 100.0
+
+    def perf_counter(self) -> float:
+        self.now += self.steps.pop(0)
+        return self.now
+
+    def sleep(self, seconds: float) -> None:  # the RSS sampler's thread polls with real sleeps
+        time.sleep(seconds)
+
+
+def _timed(durations: list[float], warmup: int = 0) -> list[float]:
+    """Clock steps of one bench timing loop whose timed calls take ``durations``: a warmup call reads the clock
+    once (its start), each timed call twice (start, a gap of 1 s after the previous reading; end)."""
+    steps = [1.0] * warmup
+    for d in durations:
+        steps += [1.0, d]
+    return steps
+
+
+def _phase(scale: float) -> list[float]:
+    """One timing loop at warmup=1, repeats=3: calls of 10, 30 and 20 ms, all × ``scale``."""
+    return _timed([0.010 * scale, 0.030 * scale, 0.020 * scale], warmup=1)
+
+
+def test_run_bench_figures_are_the_median_iqr_and_rate_of_the_timed_calls(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Per precision: latency (batch 1), throughput (batch 2) and the training step, each timed warmup + 3 times;
+    the clock is injected, so every figure is known: median 20 ms × scale, IQR 10 ms × scale, 2 / median."""
+    import bev360.bench as bench_module
+
+    clock = FakeClock([d for scale in (1, 2, 3, 4, 5, 6) for d in _phase(scale)])
+    monkeypatch.setattr(bench_module, "time", clock)
+    res = run_bench(_net(), image_size=(32, 64), batch=2, device="cpu", repeats=3, warmup=1, timing=True)
+    assert clock.steps == []  # every phase was timed warmup + repeats times, and nothing else
     assert set(res["timing"]) == {"fp32", "bf16"}
-    for t in res["timing"].values():
-        assert t["latency_ms_median"] > 0 and t["latency_ms_iqr"] >= 0
-        assert t["throughput_img_s"] > 0 and t["train_step_s_median"] > 0
-        assert t["peak_mem_train_mb"] >= 0
+    for precision, first in (("fp32", 1), ("bf16", 4)):  # scales: latency, throughput, training step
+        t = res["timing"][precision]
+        assert t["latency_ms_median"] == pytest.approx(20.0 * first)
+        assert t["latency_ms_iqr"] == pytest.approx(10.0 * first)  # quartiles 15 and 25 ms of 10, 20, 30
+        assert t["throughput_img_s"] == pytest.approx(2 / (0.020 * (first + 1)))
+        assert t["train_step_s_median"] == pytest.approx(0.020 * (first + 2))
+        assert t["peak_mem_infer_mb"] >= 0 and t["peak_mem_train_mb"] >= 0
     assert res["memory_method"] == "cpu_peak_rss_sampled"
-    assert "bf16" in format_table(res)
+    table = format_table(res)
+    assert "bf16" in table and "80.0" in table  # bf16's latency in ms
 
 
 @pytest.mark.slow
-def test_training_step_is_timed_on_the_output_grid_of_a_coarser_lattice() -> None:
+def test_run_bench_with_the_real_clock_gives_finite_consistent_figures() -> None:
+    res = run_bench(_net(), image_size=(32, 64), batch=2, device="cpu", repeats=2, warmup=0, timing=True)
+    keys = {
+        "latency_ms_median",
+        "latency_ms_iqr",
+        "throughput_img_s",
+        "train_step_s_median",
+        "peak_mem_infer_mb",
+        "peak_mem_train_mb",
+    }
+    for t in res["timing"].values():
+        assert set(t) == keys and all(math.isfinite(t[k]) for k in keys)
+        assert t["latency_ms_median"] > 0 and t["latency_ms_iqr"] >= 0 and t["train_step_s_median"] > 0
+        assert t["throughput_img_s"] > 0
+
+
+def test_training_step_is_timed_on_the_output_grid_of_a_coarser_lattice(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import bev360.bench as bench_module
+
     torch.manual_seed(0)
     coarse = BEVGrid(rows=20, cols=20, resolution=5.0, heights=(-0.875, 1.625))
     net = BEVNet(Backbone("resnet18"), functools.partial(DenseSampler), grid=coarse, out_grid=SMALL)
+    clock = FakeClock(_timed([0.5, 0.5, 0.25]))  # latency, throughput, training step at repeats=1
+    monkeypatch.setattr(bench_module, "time", clock)
     res = run_bench(net, image_size=(32, 64), batch=1, device="cpu", precisions=["bf16"], repeats=1, warmup=0)
     assert res["grid"] == [40, 40] and res["lattice"] == [20, 20]
-    assert res["timing"]["bf16"]["train_step_s_median"] > 0
+    assert res["timing"]["bf16"]["train_step_s_median"] == pytest.approx(0.25) and clock.steps == []
 
 
 def test_onnxruntime_row_beside_torch() -> None:

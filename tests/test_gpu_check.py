@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -256,7 +258,7 @@ def test_tables_render_the_report() -> None:
         assert needle in text
 
 
-# ---------------------------------------------------------------------------- parity (CPU against CPU here)
+# ---------------------------------------------------------------------------- parity (CPU against CPU, and a perturbed stand-in)
 def test_eval_parity_compares_the_same_frames_and_weights(trained_run) -> None:
     result = gpu_check.eval_parity(trained_run["summary"]["checkpoint"], device="cpu", frames=4)
     assert result["frames"] == 2  # the tiny set holds 2 held-out frames
@@ -267,3 +269,31 @@ def test_eval_parity_compares_the_same_frames_and_weights(trained_run) -> None:
     assert 0 < result["max_abs_diff_bf16"] < 1.0  # bf16 autocast moves the logits a little
     record = gpu_check.parity_record("missing", "/no/such.ckpt", device="cpu")
     assert not record["ok"] and record["status"].startswith("skipped")
+
+
+def test_eval_parity_reports_a_device_whose_logits_differ(trained_run, monkeypatch) -> None:
+    """A stand-in "GPU" copy whose seg logits are 5 higher on the first BEV row: the figures show it."""
+    real_deepcopy = copy.deepcopy
+
+    def perturbed_copy(model: Any) -> Any:
+        other = real_deepcopy(model)
+
+        def shift_first_row(module: Any, args: Any, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            seg = out["seg"].clone()
+            seg[..., 0, :] += 5.0
+            return {**out, "seg": seg}
+
+        other.register_forward_hook(shift_first_row)
+        return other
+
+    monkeypatch.setattr(gpu_check, "copy", SimpleNamespace(deepcopy=perturbed_copy))
+    result = gpu_check.eval_parity(trained_run["summary"]["checkpoint"], device="cpu", frames=4)
+    assert result["max_abs_diff_fp32"] == pytest.approx(5.0, abs=1e-4)
+    assert result["max_abs_diff_bf16"] >= 4.5
+    # the 3-step model's logits lie within ±5: first-row cells it called empty now read occupied, and only
+    # those (40 columns: helpers.config.TINY_GRID)
+    assert 1 <= result["cells_flipped_fp32"] <= result["frames"] * 40
+    assert result["agreement_fp32"]["iou_100"] < 1.0
+    assert result["device_fp32"] != result["cpu"]
+    # the CPU side is the checkpoint's own: the IoU its run logged
+    assert result["cpu"]["iou_100"] == pytest.approx(trained_run["summary"]["val"]["iou_100"], abs=1e-6)
