@@ -221,3 +221,22 @@ def test_hydra_flags_and_no_ckpt_path_leave_the_command_line_alone(tmp_path: Pat
     assert resume_in_place(["seed=1"]) == ["seed=1"]
     assert resume_in_place(["--help", "ckpt_path=last"]) == ["--help", "ckpt_path=last"]
     assert resume_in_place(["ckpt_path=null"]) == ["ckpt_path=null"]
+
+
+def test_an_explicit_crafted_checkpoint_is_refused_before_any_run_folder(tmp_path: Path) -> None:
+    from bev360.runs import CheckpointReadError
+
+    logs = tmp_path / "logs"
+    ckpt = finished_run(logs, "crafted", epochs=1, steps=3, max_epochs=2, metrics=False)
+    checkpoint = torch.load(ckpt, weights_only=True)
+    marker = tmp_path / "pwned"
+    checkpoint["bev360_config"]["grid"] = {
+        "rows": f"${{oc.create:{{_target_: builtins.open, file: {marker}, mode: w}}}}"
+    }
+    torch.save(checkpoint, ckpt)
+    before = sorted(p for p in tmp_path.rglob("*"))
+    with pytest.raises(
+        CheckpointReadError, match=r"cannot resume a run: it is refused as data: .*grid\.rows"
+    ):
+        resume_in_place([f"ckpt_path={ckpt}", f"paths.log_dir={logs}", "trainer.max_epochs=2"])
+    assert not marker.exists() and sorted(p for p in tmp_path.rglob("*")) == before

@@ -329,7 +329,7 @@ def resume_in_place(args: list[str]) -> list[str]:
     from hydra.core.global_hydra import GlobalHydra
 
     from bev360.config import compose_config
-    from bev360.runs import find_last_checkpoint, read_checkpoint
+    from bev360.runs import CheckpointReadError, checkpoint_problem, find_last_checkpoint, read_checkpoint
 
     given = [a for a in args if _override_key(a) == "ckpt_path"]
     own_dir = any(_override_key(a) in ("hydra.run.dir", "paths.output_dir") for a in args)
@@ -348,6 +348,9 @@ def resume_in_place(args: list[str]) -> list[str]:
     ckpt = find_last_checkpoint(log_dir, task_name) if value == "last" else Path(value)
     if not ckpt.is_file():
         return args  # resolve_ckpt_path names the missing file
+    problem = checkpoint_problem(ckpt)
+    if problem is not None:  # before Hydra makes a run folder or anything is built
+        raise CheckpointReadError(f"ckpt_path={ckpt} cannot resume a run: it {problem}", problem)
     message = finished_message(ckpt, read_checkpoint(ckpt), cfg)
     if message is not None:
         print(message, flush=True)
