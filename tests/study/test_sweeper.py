@@ -357,14 +357,15 @@ def check_each_trial_ran_once(study, n_trials):
 
 
 def run_two_workers(tmp_path, storage, n_trials, sleep_s=2):
-    """A study of ``n_trials`` stand-in trials (``sleep_s`` each) run by 2 worker processes on ``storage``."""
+    """A study of ``n_trials`` stand-in trials (``sleep_s`` each) run by 2 worker processes on ``storage``; every
+    trial first waits (up to 2 min) until trials of two processes have started, so both workers get one."""
     proc = run_study(
         tmp_path,
         f"hydra.sweeper.n_trials={n_trials}",
         "hydra.sweeper.workers=2",
         *NO_PRUNING,
         storage=storage,
-        env={"FAKE_TRAIN_SLEEP": str(sleep_s)},
+        env={"FAKE_TRAIN_SLEEP": str(sleep_s), "FAKE_TRAIN_BARRIER": str(tmp_path / "barrier")},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return check_each_trial_ran_once(load(tmp_path, storage=storage), n_trials)
@@ -372,7 +373,8 @@ def run_two_workers(tmp_path, storage, n_trials, sleep_s=2):
 
 @pytest.mark.slow
 def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
-    run_two_workers(tmp_path, f"journal:{tmp_path}/study.journal", 4)
+    workers = run_two_workers(tmp_path, f"journal:{tmp_path}/study.journal", 4)
+    assert len(workers) == 2, f"both workers should have run trials, got {workers}"
     assert all((tmp_path / "logs" / "optuna" / "s" / f"worker_{i}.log").is_file() for i in range(2))
     # the workers found the storage in their environment, not on their command line
     lines = [p.read_text() for p in (tmp_path / "logs" / "optuna" / "s").glob("trial_*/cmdline.txt")]
