@@ -28,13 +28,14 @@ STORAGE ?= sqlite:///logs/optuna/$(STUDY).db
 QUICK_SWEEP ?= trainer.max_epochs=3 'data.image_size=[192,384]' test=false
 RUNS ?= logs
 
-.PHONY: install lock test test-deps train data lint format clean help sweep sweep-grid report dashboard docs docs-img \
+.PHONY: install lock test test-fast test-deps train data lint format clean help sweep sweep-grid report dashboard docs docs-img \
         docs-img-show docs-img-quickstart docs-img-coarse-fine docs-img-predict docs-img-report
 
 help:
 	@echo "make install  - create .venv and install bev360 with its dev extras, versions from $(CONSTRAINTS) (idempotent)"
 	@echo "make lock     - re-resolve $(CONSTRAINTS) from pyproject.toml, all extras (LOCK_ARGS=--upgrade: newest releases)"
-	@echo "make test     - run the test suite"
+	@echo "make test     - run the whole test suite, slow tests included (what CI runs: CI=true bash .ci/run)"
+	@echo "make test-fast - the quick loop: every test not marked @pytest.mark.slow (-m \"not slow\")"
 	@echo "make train    - generate the synthetic set if missing, train the quickstart, evaluate"
 	@echo "make data     - generate the default synthetic dataset into $(DATA_DIR)"
 	@echo "make lint     - ruff check + format check + mypy (config: [tool.mypy] in pyproject.toml)"
@@ -97,6 +98,10 @@ test-deps:
 
 test: install test-deps
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
+
+# The quick loop while editing; `make test` (and CI) still run the slow tests too.
+test-fast: install
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -m "not slow" $(PYTEST_ARGS)
 
 data: install
 	$(PY) -m bev360.data synth --out $(DATA_DIR) --frames $(FRAMES) --seed $(SEED) --if-missing

@@ -65,3 +65,24 @@ def test_with_room_the_install_runs_pip_without_its_cache(sandbox: Path) -> None
     assert calls[0].startswith("pip install -q torch==") and calls[-1].startswith("pip install -q -e .[dev]")
     assert all(c.endswith("cache=1") for c in calls)
     assert (sandbox / ".venv" / ".installed").exists()
+
+
+def test_test_fast_deselects_the_slow_tests_and_test_runs_them(sandbox: Path) -> None:
+    # an installed sandbox: the stamp is newer than pyproject.toml, so only the pytest lines are left to run
+    (sandbox / ".venv" / ".installed").touch()
+    _fake(sandbox / ".venv" / "bin" / "python", f'echo "python $*" >> {sandbox / "python.log"}\n')
+    env = {**os.environ, "PATH": f"{sandbox / 'fakebin'}{os.pathsep}{os.environ['PATH']}"}
+    for target in ("test-fast", "help"):
+        proc = subprocess.run(
+            ["make", target], cwd=sandbox, env=env, capture_output=True, text=True, timeout=60
+        )
+        assert proc.returncode == 0, proc.stderr
+    assert (sandbox / "python.log").read_text().splitlines() == [
+        "python -m pytest -q -n 2 --dist loadfile -m not slow"
+    ]
+    assert "make test-fast" in proc.stdout and "not slow" in proc.stdout
+    dry = subprocess.run(
+        ["make", "-n", "test"], cwd=sandbox, env=env, capture_output=True, text=True, timeout=60
+    )
+    pytest_line = next(line for line in dry.stdout.splitlines() if "-m pytest" in line)
+    assert "-m pytest -q -n 2 --dist loadfile" in pytest_line and "slow" not in pytest_line
