@@ -607,6 +607,12 @@ def _one_line(err: BaseException, limit: int = 200) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
+def _shown(value: object, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters: a message quotes a wrong value, not a megabyte of it."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def _numpy_global(module: str, name: str):
     # numpy 2 moved numpy.core → numpy._core; pickles from either era name one of the two.
     for candidate in (
@@ -766,18 +772,33 @@ def read_os1(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise DatasetFormatError(path, "os1.json is missing")
+    text = "\n".join(_text_lines(path))
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta = json.loads(text)
     except json.JSONDecodeError as err:
         raise DatasetFormatError(path, f"not valid JSON: {err}") from None
+    except RecursionError:
+        raise DatasetFormatError(path, "not valid JSON: nested too deep to decode") from None
+    except ValueError as err:  # not a JSONDecodeError: an integer longer than Python converts (4300 digits)
+        raise DatasetFormatError(path, f"not valid JSON: {_one_line(err)}") from None
     fmt = meta.get("data_format") if isinstance(meta, dict) else None
     if not isinstance(fmt, dict):
         raise DatasetFormatError(path, "missing 'data_format' object")
     for key in ("pixels_per_column", "columns_per_frame", "pixel_shift_by_row"):
         if key not in fmt:
             raise DatasetFormatError(path, f"missing key data_format.{key}")
+    for key in ("pixels_per_column", "columns_per_frame"):
+        value = fmt[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise DatasetFormatError(
+                path, f"data_format.{key} must be a positive integer, got {_shown(value)}"
+            )
     shifts = fmt["pixel_shift_by_row"]
-    if not isinstance(shifts, list) or len(shifts) != fmt["pixels_per_column"]:
+    if (
+        not isinstance(shifts, list)
+        or len(shifts) != fmt["pixels_per_column"]
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in shifts)
+    ):
         raise DatasetFormatError(
             path, f"data_format.pixel_shift_by_row must list {fmt['pixels_per_column']} ints (one per beam)"
         )
