@@ -144,3 +144,67 @@ def test_the_lock_is_uv_output_for_every_extra_around_the_torch_make_install_pin
     assert makefile_pin.split() == torch_txt == ["torch==2.14.1", "torchvision==0.29.1"]
     pins = _pins(LOCK.read_text())
     assert (pins["torch"], pins["torchvision"]) == ("2.14.1", "0.29.1")
+
+
+@pytest.mark.slow
+def test_the_built_wheel_trains_a_smoke_run_outside_the_checkout(tmp_path: Path) -> None:
+    """`pip wheel .`, installed into a folder of its own, runs `python -m bev360.train debug=smoke` from a working
+    directory outside the checkout: the config tree, the templates and the study specs ship inside it."""
+    import os
+    import subprocess
+    import zipfile
+
+    wheels = tmp_path / "wheels"
+    build = [
+        sys.executable,
+        "-m",
+        "pip",
+        "wheel",
+        "--no-deps",
+        "--no-build-isolation",
+        "-q",
+        "-w",
+        str(wheels),
+    ]
+    proc = subprocess.run([*build, str(REPO)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (wheel,) = wheels.glob("bev360-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for shipped in (
+        "bev360/conf/train.yaml",
+        "bev360/conf/debug/smoke.yaml",
+        "bev360/conf/hparams_search/gamma_optuna.yaml",
+        "bev360/sweeps/gamma_grid.yaml",
+        "bev360/report/templates/page.html.j2",
+        "bev360/py.typed",
+    ):
+        assert shipped in names, f"{shipped} is not in {wheel.name}"
+    assert any(n.startswith("bev360/models/templates/") for n in names)
+    site = tmp_path / "site"
+    install = [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)]
+    proc = subprocess.run(install, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    work = tmp_path / "work"  # outside the checkout: nothing is read from the repository's conf/
+    work.mkdir()
+    # the wheel's copy first on the path, ahead of the checkout's editable install; the dependencies from .venv
+    env = {**os.environ, "PYTHONPATH": str(site), "WANDB_MODE": "disabled"}
+
+    def run(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, *argv], capture_output=True, text=True, timeout=600, cwd=work, env=env
+        )
+
+    where = run("-c", "import bev360, bev360.runs as r; print(bev360.__file__); print(r.CONFIG_DIR)")
+    assert where.returncode == 0, where.stderr[-3000:]
+    module_file, config_dir = where.stdout.split()
+    assert Path(module_file).is_relative_to(site) and Path(config_dir).is_relative_to(site)
+    data, logs = tmp_path / "data", tmp_path / "logs"
+    synth = run(
+        "-m", "bev360.data", "synth", "--out", str(data), "--frames", "8", "--height", "64", "--quiet"
+    )
+    assert synth.returncode == 0, synth.stderr[-3000:]
+    trained = run("-m", "bev360.train", "debug=smoke", f"data.root={data}", f"paths.log_dir={logs}")
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    (record,) = logs.rglob("metrics.json")
+    assert record.is_file() and '"iou_100"' in record.read_text()
+    assert not list(work.iterdir())  # the run wrote under paths.log_dir, nothing into the working directory
