@@ -1,8 +1,10 @@
 """Hypothesis settings of the fuzz tests: one fixed, database-free profile, so every run tries the same inputs.
 
 ``derandomize=True`` draws the examples from a seed derived from each test, so CI and a laptop see the same
-inputs and a failure reproduces; ``database=None`` keeps no ``.hypothesis/`` folder in the checkout. No deadline:
-the machines are shared, and the tests assert what a parser does, not how fast.
+inputs and a failure reproduces; ``database=None`` replays no examples saved by an earlier run, so a run depends
+on the code alone (Hypothesis still caches constants under the ignored ``.hypothesis/``). No deadline: the
+machines are shared, and the tests assert what a parser does, not how fast. A failing example found here is
+kept as an ``@example`` on its property.
 """
 
 from __future__ import annotations
