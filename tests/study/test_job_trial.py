@@ -190,8 +190,13 @@ def sweeper_on(tmp_path: Path, launcher: JobsThatDie, **kwargs: Any) -> OptunaSw
         sampler=None, pruner=None, params={"model.loss.gamma": "interval(0.0, 5.0)"}, enqueue=[], workers=1,
         timeout=None, worker=False, **kwargs,
     )  # fmt: skip
+    # the swept key exists in the config, as in a composed train config (the sweeper refuses unknown ones)
     sweeper.config = OmegaConf.create(
-        {"paths": {"log_dir": str(tmp_path)}, "optimized_metric": "val/iou_100"}
+        {
+            "paths": {"log_dir": str(tmp_path)},
+            "optimized_metric": "val/iou_100",
+            "model": {"loss": {"gamma": 2.0}},
+        }
     )
     sweeper.launcher = launcher
     return sweeper
