@@ -388,9 +388,9 @@ class InterruptCheckpoint(L.Callback):
     it exactly, as from a mid-epoch resume point. The fit then raises :class:`StopRequested`, whose
     ``interrupted`` (a :class:`TrainingInterrupted`) the caller raises in its place.
 
-    A second Ctrl-C stops at once, without saving (Lightning's own interrupt: exit status 1). SIGINT is caught from
-    the start of the fit, SIGTERM from the sanity check (or training) on, in place of Lightning's handler, whose stop
-    would exit 0 and save nothing; after training the previous handlers are back. With several processes a signal on any rank stops all of them at the
+    A second Ctrl-C stops at once, without saving (Lightning's own interrupt: exit status 1). Both are caught from
+    the sanity check (or the start of training) on, SIGTERM in place of Lightning's handler, whose stop would exit 0
+    and save nothing; after training the previous handlers are back. With several processes a signal on any rank stops all of them at the
     same step. ``resumed_from`` names the checkpoint a fit resumed (path and global step), for the run record.
     """
 
@@ -439,12 +439,12 @@ class InterruptCheckpoint(L.Callback):
 
     # ----------------------------------------------------------------------------------------------- hooks
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Catch SIGINT from here on (the sanity check included)."""
+        """Forget any earlier request."""
         self.requested = None
-        self._install(signal.SIGINT)
 
     def on_sanity_check_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Catch SIGTERM too, in place of Lightning's handler (installed after ``on_fit_start``)."""
+        """Catch both signals from here on, in place of Lightning's SIGTERM handler (installed after
+        ``on_fit_start``, and put back with the handlers it found when the fit ends)."""
         self._install(*STOP_SIGNALS)
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
