@@ -297,3 +297,19 @@ def test_eval_parity_reports_a_device_whose_logits_differ(trained_run, monkeypat
     assert result["device_fp32"] != result["cpu"]
     # the CPU side is the checkpoint's own: the IoU its run logged
     assert result["cpu"]["iou_100"] == pytest.approx(trained_run["summary"]["val"]["iou_100"], abs=1e-6)
+    # and the check's verdict: such a device fails, naming the difference
+    assert gpu_check.parity_problem(result).startswith("fp32 logits differ from the CPU's by up to 5")
+    record = gpu_check.parity_record("perturbed", trained_run["summary"]["checkpoint"], device="cpu")
+    assert not record["ok"] and record["status"].startswith("failed: fp32 logits differ")
+
+
+def test_parity_fails_on_disagreeing_cells_within_the_logit_tolerance() -> None:
+    same = {
+        "max_abs_logit": 10.0,
+        "max_abs_diff_fp32": 0.01,
+        "agreement_fp32": {"iou_100": 1.0, "iou_20": 1.0},
+    }
+    assert gpu_check.parity_problem(same) is None
+    flipped = {**same, "agreement_fp32": {"iou_100": 1.0, "iou_20": 0.9}}
+    assert "agree with the CPU's at IoU 0.900" in gpu_check.parity_problem(flipped)
+    assert "allowed 0.1" in gpu_check.parity_problem({**same, "max_abs_diff_fp32": 0.5})

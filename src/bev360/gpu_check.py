@@ -37,6 +37,10 @@ BENCH_BATCHES = (1, 6)
 BENCH_PRECISIONS = ("fp32", "bf16")
 #: Frames of the synthetic set the smoke runs train on (its held-out quarter serves validation, test, parity).
 DATA_FRAMES = 16
+#: fp32 parity: the largest |Δ| of the logits allowed, as a fraction of the largest logit (TF32 convolutions).
+PARITY_FP32_RTOL = 1e-2
+#: fp32 parity: the least IoU of the device's predicted cells against the CPU's, at every range.
+PARITY_MIN_AGREEMENT = 0.99
 PARITY_FRAMES = 4
 EXIT_NO_CUDA = 2
 EXIT_FAILED = 1
@@ -252,7 +256,31 @@ def parity_record(name: str, checkpoint: str | Path | None, device: str = "cuda"
         result = eval_parity(checkpoint, device)
     except Exception as err:  # recorded in the report, so the other figures still come out
         return {**record, "ok": False, "status": f"failed: {type(err).__name__}: {err}"[:1500]}
-    return {**record, "ok": True, "status": "ok", "wall_s": round(time.perf_counter() - t0, 1), **result}
+    problem = parity_problem(result)
+    status = "ok" if problem is None else f"failed: {problem}"
+    wall = round(time.perf_counter() - t0, 1)
+    return {**record, "ok": problem is None, "status": status, "wall_s": wall, **result}
+
+
+def parity_problem(result: Mapping[str, Any]) -> str | None:
+    """Why the device's fp32 logits do not match the CPU's, else None (bf16 figures are reported, not judged).
+
+    The fp32 logits may differ by :data:`PARITY_FP32_RTOL` of the largest logit (cuDNN convolutions run in TF32 by
+    default), and the device's predicted cells must agree with the CPU's at IoU >= :data:`PARITY_MIN_AGREEMENT` at
+    every range.
+    """
+    limit = PARITY_FP32_RTOL * max(1.0, float(result["max_abs_logit"]))
+    if result["max_abs_diff_fp32"] > limit:
+        return (
+            f"fp32 logits differ from the CPU's by up to {result['max_abs_diff_fp32']:.3g} (allowed {limit:.3g}, "
+            f"{PARITY_FP32_RTOL:g} of the largest logit)"
+        )
+    worst = min(result["agreement_fp32"].values(), default=1.0)
+    if worst < PARITY_MIN_AGREEMENT:
+        return (
+            f"the device's predicted cells agree with the CPU's at IoU {worst:.3f} < {PARITY_MIN_AGREEMENT}"
+        )
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- report
