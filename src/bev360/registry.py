@@ -233,7 +233,7 @@ def check_targets(cfg: Any, *, source: str, skip: tuple[str, ...] = ()) -> None:
         if not is_registered(node["_target_"])
     ]
     if bad:
-        keys = "; ".join(f"{key} = {_show(target)}" for key, target in bad)
+        keys = "; ".join(f"{_one_line(key)} = {_show(target)}" for key, target in bad)
         raise UnregisteredTargetError(
             f"{source}: {len(bad)} `_target_` not registered with bev360.registry, so nothing was built: "
             f"{keys}. {_FIX}"
@@ -328,7 +328,7 @@ def check_stored_config(
 
 def _check_plain(value: Any, where: str, path: str = "", depth: int = 0) -> None:
     """Refuse values that are not config data, strings holding an interpolation, and absurd nesting."""
-    shown = path or "(top level)"
+    shown = _one_line(path) if path else "(top level)"
     if depth > MAX_STORED_DEPTH:
         raise StoredConfigError(
             f"{where}: `{shown}` is nested deeper than {MAX_STORED_DEPTH} levels; bev360 writes no such config"
@@ -407,6 +407,13 @@ def _age(written: Mapping[str, Any]) -> str:
     if version != bev360_version():
         return f"bev360 {version} wrote it: retrain with this bev360, or read it with bev360 {version}"
     return "fix the file, or write it again with bev360"
+
+
+def _one_line(text: str) -> str:
+    """A key path from a file as message text: line breaks and other unprintable characters escaped (``\\n``), so
+    the error stays one line whatever the file holds."""
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
 
 
 def _show(target: Any) -> str:

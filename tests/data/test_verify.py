@@ -62,7 +62,7 @@ def test_verify_lists_unknown_class_names_with_counts(copy_of: Path, capsys):
     )
     out = capsys.readouterr().out
     assert "car 2 → vehicle" in out and "Van 1 → ignored" in out and "does not list" not in out
-    assert main(["verify", str(copy_of), "--no-md5", "--class-map", "car"]) == 1
+    assert main(["verify", str(copy_of), "--no-md5", "--class-map", "car"]) == 2  # bad option: exit 2
     assert "expected NAME=GROUP" in capsys.readouterr().err
 
 

@@ -335,20 +335,14 @@ def test_any_config_json_is_read_as_data_or_refused(evil: Path, data: st.DataObj
     assert _markers(evil) == [] and EVIL_MODULE not in sys.modules
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(RecursionError, ValueError),
-    reason="models/hub.py read_config catches only JSONDecodeError from json.loads: deep nesting raises "
-    "RecursionError and an integer of more than 4300 digits a plain ValueError (fix: catch both there)",
-)
 @pytest.mark.parametrize(
     "text", ["[" * 100_000 + "]" * 100_000, '{"bev360_format": ' + "9" * 5000 + "}"], ids=["deep", "long_int"]
 )
 def test_config_json_that_json_cannot_decode_is_a_format_error(evil: Path, text: str) -> None:
-    """Found by hand from the record reader's cases: both escape read_config as another exception today."""
+    """Found by hand from the record reader's cases: deep nesting and a 5,000-digit integer are format errors."""
     from bev360.models.hub import PretrainedFormatError, read_config
 
     path = evil / "config.json"
     path.write_text(text, encoding="utf-8")
-    with pytest.raises(PretrainedFormatError, match=r"config\.json is not readable JSON"):
+    with pytest.raises(PretrainedFormatError, match=r"config\.json (is not readable JSON|nests its JSON too deep)"):
         read_config(path)
