@@ -344,5 +344,7 @@ def test_config_json_that_json_cannot_decode_is_a_format_error(evil: Path, text:
 
     path = evil / "config.json"
     path.write_text(text, encoding="utf-8")
-    with pytest.raises(PretrainedFormatError, match=r"config\.json (is not readable JSON|nests its JSON too deep)"):
+    with pytest.raises(
+        PretrainedFormatError, match=r"config\.json (is not readable JSON|nests its JSON too deep)"
+    ):
         read_config(path)

@@ -169,7 +169,9 @@ def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     except RecursionError as err:  # nesting deeper than the parser's stack
         raise PretrainedFormatError(f"{path} nests its JSON too deep to read; re-export the model") from err
     except ValueError as err:  # e.g. an integer past Python's digit limit
-        raise PretrainedFormatError(f"{path} is not readable JSON ({str(err)[:200]}); re-export the model") from err
+        raise PretrainedFormatError(
+            f"{path} is not readable JSON ({str(err)[:200]}); re-export the model"
+        ) from err
     if not isinstance(config, dict):
         raise PretrainedFormatError(
             f"{path} holds a JSON {type(config).__name__}, not the object bev360 writes"
