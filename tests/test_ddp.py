@@ -162,6 +162,12 @@ class FrameProbe(L.Callback):
         self._write(trainer, "test")
 
 
+# A target registered at run time is registered in the process that called register(): ddp_spawn's workers are new
+# processes, which import this module to unpickle the probe, and the post-fit test restores a checkpoint whose stored
+# config names it. Registering at import registers it in every process; the test unregisters it when done.
+registry.register(FrameProbe)
+
+
 @pytest.mark.slow
 def test_two_process_fit_and_post_fit_test(uneven_dataset: Path, tmp_path: Path) -> None:
     probe = tmp_path / "probe"

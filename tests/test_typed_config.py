@@ -84,7 +84,7 @@ def test_every_bad_key_is_listed_with_its_full_path(compose_fast) -> None:
         check_config(cfg, source="test")
     assert [x.strip() for x in str(err.value).splitlines()[1:-1]] == [
         "data.image_size: expected Sequence[int] | None, got list [64, 'wide']",
-        "data.batchsize: not a parameter of bev360.data.Dur360BEVDataModule",
+        "data.batchsize: not a parameter of bev360.data.Dur360BEVDataModule; did you mean data.batch_size?",
         "model.optimizer.lr: expected float | Tensor, got str 'fast'",
         "model.scheduler.max_lr: expected float | list[float], got str 'fast'",  # ${model.optimizer.lr}
         "trainer.devices: expected Union[list[int], str, int], got bool True",

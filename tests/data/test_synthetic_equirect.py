@@ -174,7 +174,7 @@ def test_the_equirect_command_writes_resumes_and_checks_the_seed(
     )
     assert files[0].is_file() and files[2].stat().st_mtime_ns == before
     # a set of another seed is refused, naming the label file and the fix
-    assert main(["equirect", str(tiny_dataset), "--seed", "7", "--out", str(tmp_path / "x"), "--quiet"]) == 1
+    assert main(["equirect", str(tiny_dataset), "--seed", "7", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert not (tmp_path / "x").exists()
     err = capsys.readouterr().err
     assert "0000000000.txt is not the label file seed 7 gives" in err and "another seed" in err
