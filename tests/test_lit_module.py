@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import lightning as L
@@ -182,6 +183,23 @@ def test_no_scheduler_means_a_constant_lr(tmp_path: Path) -> None:
     assert trainer.lr_scheduler_configs == [] and trainer.optimizers[0].param_groups[0]["lr"] == 1e-3
 
 
+@pytest.fixture(scope="module")
+def final_grad(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., torch.Tensor]:
+    """final_grad(switches, max_steps, accumulate) → ``_final_grad``'s gradient, each combination fitted once per
+    module: the fit is deterministic (seeded, lr 0), and both gradient tests need the single-step g of each
+    switch set."""
+    root = tmp_path_factory.mktemp("final_grad")
+    fitted: dict[tuple, torch.Tensor] = {}
+
+    def get(switches: dict, max_steps: int, accumulate: int) -> torch.Tensor:
+        key = (tuple(sorted(switches.items())), max_steps, accumulate)
+        if key not in fitted:
+            fitted[key] = _final_grad(root / str(len(fitted)), switches, max_steps, accumulate)
+        return fitted[key].clone()
+
+    return get
+
+
 def _final_grad(tmp_path: Path, switches: dict, max_steps: int, accumulate: int) -> torch.Tensor:
     torch.manual_seed(0)
     # lr 0: the weights never change, so every micro-batch of the same frames gives the same gradient g.
@@ -200,10 +218,10 @@ def _final_grad(tmp_path: Path, switches: dict, max_steps: int, accumulate: int)
     ("switches", "factor"),
     [({}, 1), ({"zero_grad": False}, 3), ({"divide_accumulated_loss": False}, 1), ({"paper": True}, 3)],
 )
-def test_never_zeroed_gradients_persist_across_steps(tmp_path: Path, switches: dict, factor: int) -> None:
-    g = _final_grad(tmp_path, switches, max_steps=1, accumulate=1)
+def test_never_zeroed_gradients_persist_across_steps(final_grad, switches: dict, factor: int) -> None:
+    g = final_grad(switches, max_steps=1, accumulate=1)
     assert g.abs().sum() > 0
-    after_3 = _final_grad(tmp_path, switches, max_steps=3, accumulate=1)
+    after_3 = final_grad(switches, max_steps=3, accumulate=1)
     # zeroed before each step: g; never zeroed: g + g + g (docs/reference.md#quirk-gradients-never-zeroed)
     torch.testing.assert_close(after_3, factor * g)
 
@@ -212,11 +230,9 @@ def test_never_zeroed_gradients_persist_across_steps(tmp_path: Path, switches: d
     ("switches", "factor"),
     [({}, 1), ({"divide_accumulated_loss": False}, 2), ({"zero_grad": False}, 1), ({"paper": True}, 2)],
 )
-def test_undivided_accumulation_sums_instead_of_averaging(
-    tmp_path: Path, switches: dict, factor: int
-) -> None:
-    g = _final_grad(tmp_path, switches, max_steps=1, accumulate=1)
-    accumulated = _final_grad(tmp_path, switches, max_steps=1, accumulate=2)
+def test_undivided_accumulation_sums_instead_of_averaging(final_grad, switches: dict, factor: int) -> None:
+    g = final_grad(switches, max_steps=1, accumulate=1)
+    accumulated = final_grad(switches, max_steps=1, accumulate=2)
     # divided: the mean of two equal micro-batch gradients; undivided: their sum
     # (docs/reference.md#quirk-accumulated-loss-not-divided)
     torch.testing.assert_close(accumulated, factor * g)

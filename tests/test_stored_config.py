@@ -78,6 +78,29 @@ def trained_ckpt(trained_run: dict[str, Any]) -> Path:
 
 
 @pytest.fixture(scope="module")
+def crafted(trained_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """crafted(name, edit) → ``craft`` of the trained checkpoint, written once per module for each name: the
+    checkpoint is large, and every consumer only reads it (each test keeps its own outputs in its tmp_path)."""
+    root = tmp_path_factory.mktemp("crafted")
+    written: dict[str, Path] = {}
+
+    def get(name: str, edit: Callable[[dict[str, Any]], None]) -> Path:
+        if name not in written:
+            written[name] = craft(trained_ckpt, root / name, edit)
+        return written[name]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def planted(crafted: Callable[..., Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(checkpoint, marker): the trained checkpoint with ``plant``'s payload, and the file the payload would
+    create (a folder of its own, which no test creates on purpose)."""
+    marker = tmp_path_factory.mktemp("planted") / "pwned"
+    return crafted("crafted.ckpt", plant(marker)), marker
+
+
+@pytest.fixture(scope="module")
 def frame(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One stored frame of the tiny set, as predict's input."""
     folder = tmp_path_factory.mktemp("frame")
@@ -145,10 +168,10 @@ def test_checkpoints_record_the_bev360_version_and_record_schema(trained_ckpt: P
 
 @pytest.mark.parametrize("consumer", CONSUMERS)
 def test_an_interpolation_in_a_stored_config_is_refused_and_never_resolved(
-    consumer: str, consumers: dict[str, Consumer], trained_ckpt: Path, tmp_path: Path
+    consumer: str, consumers: dict[str, Consumer], planted: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    marker = tmp_path / "pwned"
-    crafted = craft(trained_ckpt, tmp_path / "crafted.ckpt", plant(marker))
+    crafted, marker = planted
+    assert not marker.exists()
     with pytest.raises(
         StoredConfigError, match=r"`(model\.)?grid\.rows` holds an OmegaConf interpolation"
     ) as err:
@@ -166,12 +189,12 @@ def test_an_interpolation_in_a_stored_config_is_refused_and_never_resolved(
     ids=["release", "record-schema"],
 )
 def test_a_checkpoint_of_a_newer_bev360_is_refused_naming_file_key_and_version(
-    consumer: str, consumers: dict[str, Consumer], trained_ckpt: Path, tmp_path: Path, key: str, value, shown
+    consumer: str, consumers: dict[str, Consumer], crafted: Callable[..., Path], key: str, value, shown
 ) -> None:
-    crafted = craft(trained_ckpt, tmp_path / "newer.ckpt", lambda c: c.update({key: value}))
+    newer = crafted(f"newer-{key}.ckpt", lambda c: c.update({key: value}))
     with pytest.raises(StoredConfigError, match=rf"`{key}` is {shown}: written .*newer") as err:
-        consumers[consumer](crafted)
-    assert str(crafted) in str(err.value) and "upgrade bev360" in str(err.value)
+        consumers[consumer](newer)
+    assert str(newer) in str(err.value) and "upgrade bev360" in str(err.value)
 
 
 def test_a_newer_patch_release_still_loads(trained_ckpt: Path, tmp_path: Path) -> None:
@@ -198,9 +221,9 @@ def test_a_malformed_version_is_refused(trained_ckpt: Path, tmp_path: Path) -> N
 @pytest.mark.parametrize("consumer", CONSUMERS)
 @pytest.mark.parametrize("version", [None, "0.0.1"], ids=["unversioned", "older"])
 def test_an_older_release_with_a_removed_sampler_argument_is_one_line_naming_file_and_key(
-    consumer: str, consumers: dict[str, Consumer], trained_ckpt: Path, tmp_path: Path, version: str | None
+    consumer: str, consumers: dict[str, Consumer], crafted: Callable[..., Path], version: str | None
 ) -> None:
-    old = craft(trained_ckpt, tmp_path / "old.ckpt", older_release(version))
+    old = crafted(f"old-{version}.ckpt", older_release(version))
     with pytest.raises(StoredConfigTypeError, match=r"model\.sampler\.foo: not a parameter of") as err:
         consumers[consumer](old)
     message = str(err.value)
