@@ -37,6 +37,30 @@ def run_study(
     spec="gamma_optuna",
 ):
     """Run ``python -m <module> hparams_search=<spec>`` on a study in tmp_path; returns the process."""
+    cmd, full_env = study_command(
+        tmp_path, *overrides, module=module, env=env, study=study, storage=storage, spec=spec
+    )
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=full_env)
+
+
+def start_study(tmp_path, *overrides, **kwargs):
+    """``run_study`` without waiting: the running process (output piped), for studies that may run side by side."""
+    cmd, full_env = study_command(tmp_path, *overrides, **kwargs)
+    return subprocess.Popen(
+        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=full_env
+    )
+
+
+def study_command(
+    tmp_path,
+    *overrides,
+    module="helpers.sweeper_task",
+    env=None,
+    study="s",
+    storage=None,
+    spec="gamma_optuna",
+):
+    """The command line and environment of ``run_study``."""
     storage = storage or f"sqlite:///{tmp_path}/study.db"
     cmd = [sys.executable, "-m", module, f"hparams_search={spec}", f"paths.log_dir={tmp_path}/logs"]
     cmd += [f"hydra.sweeper.storage={storage}", f"hydra.sweeper.study_name={study}", *overrides]
@@ -45,7 +69,7 @@ def run_study(
         "PYTHONPATH": os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")]),
     }
     full_env.update(env or {})
-    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=full_env)
+    return cmd, full_env
 
 
 def load(tmp_path, study="s", storage=None):
@@ -87,11 +111,19 @@ def test_study_resumes_to_n_trials_enqueued_points_first_once_each(tmp_path):
 
 def test_sampler_draw_of_trial_n_does_not_depend_on_how_the_study_was_split(tmp_path):
     common = ["hydra.sweeper.enqueue=[]", *NO_PRUNING, "hydra.sweeper.sampler.n_startup_trials=10"]
-    assert run_study(tmp_path, "hydra.sweeper.n_trials=2", *common, study="split").returncode == 0
-    assert run_study(tmp_path, "hydra.sweeper.n_trials=3", *common, study="split").returncode == 0
-    assert run_study(tmp_path, "hydra.sweeper.n_trials=3", *common, study="whole").returncode == 0
+    # the whole study runs beside the split one, in a file of its own (two writers on one SQLite file would wait)
+    whole_db = f"sqlite:///{tmp_path}/whole.db"
+    whole = start_study(tmp_path, "hydra.sweeper.n_trials=3", *common, study="whole", storage=whole_db)
+    try:
+        assert run_study(tmp_path, "hydra.sweeper.n_trials=2", *common, study="split").returncode == 0
+        assert run_study(tmp_path, "hydra.sweeper.n_trials=3", *common, study="split").returncode == 0
+        _, whole_err = whole.communicate(timeout=900)
+    finally:
+        whole.kill()
+        whole.wait()
+    assert whole.returncode == 0, whole_err[-3000:]
     split = [t.params for t in load(tmp_path, "split").trials]
-    assert split == [t.params for t in load(tmp_path, "whole").trials] and len(split) == 3
+    assert split == [t.params for t in load(tmp_path, "whole", storage=whole_db).trials] and len(split) == 3
 
 
 def test_failed_trial_is_recorded_with_its_error_and_the_study_goes_on(tmp_path):
@@ -356,14 +388,21 @@ def check_each_trial_ran_once(study, n_trials):
     return {t.user_attrs["worker"] for t in complete}
 
 
-def run_two_workers(tmp_path, storage, n_trials, sleep_s=2):
+#: A worker with nothing left to start polls for the others' running trials every heartbeat_interval / 2 s (at most
+#: 5 s); 1 s keeps a finished worker from idling seconds after the last trial (database storages: heartbeats every 1 s).
+QUICK_POLL = ["hydra.sweeper.heartbeat_interval=1"]
+
+
+def run_two_workers(tmp_path, storage, n_trials, sleep_s=0.5):
     """A study of ``n_trials`` stand-in trials (``sleep_s`` each) run by 2 worker processes on ``storage``; every
-    trial first waits (up to 2 min) until trials of two processes have started, so both workers get one."""
+    trial first waits (up to 2 min) until trials of two processes have started, so both workers get one however
+    late the second starts (the barrier, not the trials' length, makes them overlap)."""
     proc = run_study(
         tmp_path,
         f"hydra.sweeper.n_trials={n_trials}",
         "hydra.sweeper.workers=2",
         *NO_PRUNING,
+        *QUICK_POLL,
         storage=storage,
         env={"FAKE_TRAIN_SLEEP": str(sleep_s), "FAKE_TRAIN_BARRIER": str(tmp_path / "barrier")},
     )
@@ -383,13 +422,26 @@ def test_two_workers_on_a_journal_file_run_every_trial_exactly_once(tmp_path):
 
 @pytest.mark.slow
 def test_two_workers_on_postgresql_run_every_trial_exactly_once(tmp_path, postgres_url):
-    # trials long enough that a worker which starts a few seconds late still gets some
-    workers = run_two_workers(tmp_path, postgres_url, 6, sleep_s=5)
+    # a worker which starts late still gets trials: each trial waits at the barrier for the other worker's
+    workers = run_two_workers(tmp_path, postgres_url, 6)
     assert len(workers) == 2, f"both workers should have run trials, got {workers}"
 
 
 def postgres_study(url, study="s"):
     return optuna.load_study(study_name=study, storage=open_storage(url))
+
+
+def heartbeat_of(url, trial_id):
+    """The last heartbeat of a trial as the database holds it (None before its first)."""
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(url)
+    try:
+        with engine.connect() as conn:
+            query = sqlalchemy.text("SELECT heartbeat FROM trial_heartbeats WHERE trial_id = :trial")
+            return conn.execute(query, {"trial": trial_id}).scalar()
+    finally:
+        engine.dispose()
 
 
 @pytest.mark.slow
@@ -431,14 +483,20 @@ def test_killed_postgres_worker_trial_is_queued_again_and_run_by_the_other(tmp_p
             running = [t for t in study.trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
         assert running, "the first worker never started a trial"
         assert running[0].user_attrs["worker"].endswith(f":{victim.pid}")
-        time.sleep(2)  # a heartbeat or two on record
+        # wait until two heartbeats are on record, so it is their stopping that fails the trial
+        beats: set = set()
+        while len(beats) < 2 and time.monotonic() < deadline and victim.poll() is None:
+            beats |= {heartbeat_of(postgres_url, running[0]._trial_id)} - {None}
+            time.sleep(0.2)
+        assert len(beats) >= 2, f"the first worker's trial recorded heartbeats {beats}, not two"
         victim.kill()
     finally:
         victim.kill()
         victim.wait()
     killed = running[0].number
+    # the survivor waits for the killed trial however short its own trials are (running trials of other workers)
     survivor = subprocess.run(
-        args, cwd=REPO, env={**env, "FAKE_TRAIN_SLEEP": "1"}, capture_output=True, text=True, timeout=300
+        args, cwd=REPO, env={**env, "FAKE_TRAIN_SLEEP": "0.2"}, capture_output=True, text=True, timeout=300
     )
     assert survivor.returncode == 0, survivor.stderr[-3000:]
     trials = postgres_study(postgres_url).trials
@@ -472,6 +530,7 @@ def test_storage_password_stays_out_of_argv_logs_configs_records_and_report(tmp_
         "hydra.sweeper.n_trials=3",
         "hydra.sweeper.workers=2",
         *NO_PRUNING,
+        *QUICK_POLL,
         storage=templated,
         env=env,
     )
