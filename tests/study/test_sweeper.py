@@ -156,35 +156,9 @@ def test_trial_below_the_median_is_pruned(tmp_path):
     assert second.intermediate_values == {0: pytest.approx(objective(5.0))}
 
 
-RECORD_FAULTS = ["1", "directory"]
-
-
-@pytest.fixture(scope="module")
-def unreadable_record_runs(tmp_path_factory):
-    """One study per record fault, both run side by side, each in a folder of its own: ``{fault: (process,
-    folder)}``."""
-    started = {}
-    try:
-        for fault in RECORD_FAULTS:
-            tmp = tmp_path_factory.mktemp(f"record-{fault}")
-            started[fault] = (
-                start_study(tmp, "hydra.sweeper.n_trials=1", *NO_PRUNING, env={"CORRUPT_RECORD": fault}),
-                tmp,
-            )
-        runs = {}
-        for fault, (proc, tmp) in started.items():
-            stdout, stderr = proc.communicate(timeout=900)
-            runs[fault] = (subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), tmp)
-    finally:
-        for proc, _ in started.values():
-            proc.kill()
-            proc.wait()
-    return runs
-
-
-@pytest.mark.parametrize("fault", RECORD_FAULTS, ids=["corrupt", "unreadable"])
-def test_unreadable_run_record_keeps_a_finished_trial_and_says_why(unreadable_record_runs, fault):
-    proc, tmp_path = unreadable_record_runs[fault]
+@pytest.mark.parametrize("fault", ["1", "directory"], ids=["corrupt", "unreadable"])
+def test_unreadable_run_record_keeps_a_finished_trial_and_says_why(tmp_path, fault):
+    proc = run_study(tmp_path, "hydra.sweeper.n_trials=1", *NO_PRUNING, env={"CORRUPT_RECORD": fault})
     assert proc.returncode == 0, proc.stderr[-3000:]
     (trial,) = [t for t in load(tmp_path).trials if t.state != TrialState.WAITING]
     assert trial.state == TrialState.COMPLETE and trial.value == pytest.approx(objective(0.0))
