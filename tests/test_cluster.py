@@ -9,7 +9,6 @@ import re
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ from omegaconf import OmegaConf
 from bev360 import config
 from bev360.config import RUN_ID_ENV, RunIdError, compose_config, resolve_run_id
 from bev360.record import read_record
-from helpers.cluster import Background, fake_scontrol, free_port, slurm_env, without_cluster_vars
+from helpers.cluster import fake_scontrol, free_port, slurm_env, without_cluster_vars
 from helpers.config import fast_overrides
 
 TESTS_DIR = Path(__file__).resolve().parent
@@ -139,22 +138,17 @@ def test_the_processes_of_one_slurm_job_resolve_one_run_dir(tmp_path: Path) -> N
         f"print(compose_config('train', ['paths.log_dir={tmp_path}']).hydra.run.dir)"
     )
 
+    def run_dir(env: dict[str, str]) -> str:
+        proc = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return proc.stdout.strip().splitlines()[-1]
+
     job = _env(**slurm_env(4242, 29500))
-    envs = [job, {**job, "SLURM_PROCID": "1", "SLURM_RESTART_COUNT": "1"}, _env()]
-    background = Background()  # three independent processes: started together
-    try:
-        for i, env in enumerate(envs):
-            background.start(f"compose{i}", [sys.executable, "-c", code], tmp_path / "out", env=env)
-        run_dirs = []
-        for i in range(len(envs)):
-            proc = background.result(f"compose{i}", timeout=120)
-            assert proc.returncode == 0, proc.stderr[-2000:]
-            run_dirs.append(proc.stdout.strip().splitlines()[-1])
-    finally:
-        background.stop()
-    first, second, outside = run_dirs
+    first, second = run_dir(job), run_dir({**job, "SLURM_PROCID": "1", "SLURM_RESTART_COUNT": "1"})
     assert first == second == f"{tmp_path}/train/runs/slurm-4242"
-    assert LOCAL_RUN_NAME.match(Path(outside).name)  # outside a job: today's per-process folder
+    assert LOCAL_RUN_NAME.match(Path(run_dir(_env())).name)  # outside a job: today's per-process folder
 
 
 # ---------------------------------------------------------------------------------------------- configs
@@ -195,137 +189,24 @@ def test_the_slurm_launcher_preset_signals_what_the_trainer_requeues_on(tmp_path
     assert plugin.hydra.launcher.additional_parameters == {} and plugin.hydra.launcher.timeout_min == 60
 
 
-# ---------------------------------------------------------------------------------------------- the slow commands
-# The SLURM, submitit and torchrun tests each run their own command line(s), independent of one another and
-# mostly waiting (process start-up, submitit's polling, rendezvous): the module starts them all at once and each
-# test waits for its own, then asserts as if it had run it alone.
-
-
-def _requeue_env(folder: Path) -> dict[str, str]:
-    """A 1-task SLURM job's variables, with the fake ``scontrol`` (calls logged to ``scontrol.txt``) on PATH."""
-    fake_scontrol(folder / "bin", folder / "scontrol.txt")
-    env = _env(**slurm_env(515151, free_port()))
-    env["PATH"] = f"{folder / 'bin'}{os.pathsep}{env['PATH']}"
-    return env
-
-
-def _requeue_command(dataset: Path, folder: Path, signal_step: int) -> list[str]:
-    """The requeue test's train command: the SLURM trainer, the requeue signal at ``signal_step`` (0: never)."""
-    overrides = [*_data(dataset, folder / "logs"), *QUICK, "trainer=slurm", "trainer.accelerator=cpu"]
-    overrides += ["trainer.precision=32-true", "trainer.max_epochs=2", "logger=none"]
-    return [sys.executable, "-m", "helpers.cluster", str(signal_step), str(folder / "fits.jsonl"), *overrides]
-
-
-def _grid_command(dataset: Path, folder: Path) -> list[str]:
-    cmd = [sys.executable, "-m", "bev360.train", "-m", "hydra/launcher=submitit_local"]
-    return [*cmd, *_data(dataset, folder / "logs"), *QUICK, "logger=none", "model.loss.gamma=0.0,2.0"]
-
-
-def _study_command(dataset: Path, folder: Path) -> list[str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "bev360.train",
-        "hparams_search=gamma_optuna",
-        "hydra/launcher=submitit_local",
-    ]
-    cmd += [*_data(dataset, folder / "logs"), *QUICK, "logger=none", "hydra.sweeper.n_trials=2"]
-    # pruning kept: each job reports to its trial in the storage
-    return [*cmd, f"hydra.sweeper.storage=journal:{folder / 'study.journal'}"]
-
-
-def _stand_in_command(folder: Path, *overrides: str) -> list[str]:
-    """A 2-trial study of the sweeper tests' stand-in task (no training), each trial a submitit_local job."""
-    cmd = [sys.executable, "-m", "helpers.cluster", "study", "hparams_search=gamma_optuna"]
-    cmd += ["hydra/launcher=submitit_local", f"paths.log_dir={folder / 'logs'}", "hydra.sweeper.n_trials=2"]
-    return [
-        *cmd,
-        f"hydra.sweeper.storage=journal:{folder / 'study.journal'}",
-        "hydra.sweeper.study_name=s",
-        *overrides,
-    ]
-
-
-def _stand_in_study(launched: dict[str, Any], name: str) -> tuple[subprocess.CompletedProcess[str], Any]:
-    """The stand-in study ``name``'s process, once it ended, and the study as the storage holds it afterwards."""
-    import optuna
-
-    from bev360.study import open_storage
-
-    proc = launched["background"].result(name)
-    storage = f"journal:{launched[name] / 'study.journal'}"
-    return proc, optuna.load_study(study_name="s", storage=open_storage(storage))
-
-
-#: optuna's ThresholdPruner(upper=-1) in place of the median pruner: any report of a [0, 1] metric prunes.
-PRUNE_AT_ONCE = [
-    "hydra.sweeper.pruner._target_=optuna.pruners.ThresholdPruner",
-    "~hydra.sweeper.pruner.n_startup_trials",
-    "hydra.sweeper.pruner.n_warmup_steps=0",
-    "+hydra.sweeper.pruner.upper=-1.0",
-]
-
-
-def _torchrun_command(dataset: Path, folder: Path, rank: int, port: int) -> list[str]:
-    """Node ``rank`` of ``torchrun --nnodes=2 --nproc_per_node=1`` on localhost, training on the tiny data."""
-    train = [
-        *_data(dataset, folder / "logs"),
-        *QUICK,
-        "logger=none",
-        "trainer=ddp",
-        "trainer.accelerator=cpu",
-    ]
-    train += ["trainer.devices=1", "trainer.num_nodes=2", "trainer.precision=32-true", "data.batch_size=1"]
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc_per_node=1"]
-    torchrun += [f"--node_rank={rank}", "--master_addr=127.0.0.1", f"--master_port={port}"]
-    return [*torchrun, "--rdzv-id=twonodes", "-m", "bev360.train", *train]
-
-
-@pytest.fixture(scope="module")
-def launched(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    """Every slow test's first command, started together; ``[name]`` is that command's folder (and cwd)."""
-    background = Background()
-    folders = {
-        name: tmp_path_factory.mktemp(name) for name in ("requeue", "grid", "study", "pruned", "killed")
-    }
-    folders["torchrun"] = tmp_path_factory.mktemp("torchrun")
-    requeue_env = _requeue_env(folders["requeue"])
-
-    def start(name: str, command: list[str], folder: Path, env: dict[str, str] | None = None) -> None:
-        background.start(name, command, folder, env=_env() if env is None else env, cwd=folder)
-
-    try:
-        start(
-            "requeue", _requeue_command(tiny_dataset, folders["requeue"], 3), folders["requeue"], requeue_env
-        )
-        start("grid", _grid_command(tiny_dataset, folders["grid"]), folders["grid"])
-        start("study", _study_command(tiny_dataset, folders["study"]), folders["study"])
-        start("pruned", _stand_in_command(folders["pruned"], *PRUNE_AT_ONCE), folders["pruned"])
-        killed = _stand_in_command(folders["killed"], "hydra.sweeper.pruner=null")
-        start("killed", killed, folders["killed"], _env(KILL_GAMMAS="5"))
-        port = free_port()
-        for rank in range(2):
-            start(
-                f"node{rank}",
-                _torchrun_command(tiny_dataset, folders["torchrun"], rank, port),
-                folders["torchrun"],
-            )
-        yield {**folders, "background": background, "requeue_env": requeue_env}
-    finally:
-        background.stop()
-
-
 # ---------------------------------------------------------------------------------------------- SLURM requeue
 @pytest.mark.slow
-def test_a_requeued_slurm_job_resumes_from_its_hpc_checkpoint(
-    tiny_dataset: Path, launched: dict[str, Any]
-) -> None:
+def test_a_requeued_slurm_job_resumes_from_its_hpc_checkpoint(tiny_dataset: Path, tmp_path: Path) -> None:
     """Run 1 gets the requeue signal at step 3 of 4: Lightning writes hpc_ckpt_1.ckpt and calls scontrol requeue,
     which ends the job; run 2, the same job again, resumes from that checkpoint in the same run dir."""
-    folder = launched["requeue"]
-    calls, record, logs = folder / "scontrol.txt", folder / "fits.jsonl", folder / "logs"
+    calls, record = tmp_path / "scontrol.txt", tmp_path / "fits.jsonl"
+    fake_scontrol(tmp_path / "bin", calls)
+    env = _env(**slurm_env(515151, free_port()))
+    env["PATH"] = f"{tmp_path / 'bin'}{os.pathsep}{env['PATH']}"
+    logs = tmp_path / "logs"
+    overrides = [*_data(tiny_dataset, logs), *QUICK, "trainer=slurm", "trainer.accelerator=cpu"]
+    overrides += ["trainer.precision=32-true", "trainer.max_epochs=2", "logger=none"]
 
-    first = launched["background"].result("requeue")
+    def run(signal_step: int) -> subprocess.CompletedProcess[str]:
+        cmd = [sys.executable, "-m", "helpers.cluster", str(signal_step), str(record), *overrides]
+        return subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+
+    first = run(3)
     run_dir = logs / "debug" / "runs" / "slurm-515151"
     assert first.returncode == -signal.SIGKILL, first.stderr[-3000:]  # ended by the requeue, as SLURM would
     assert calls.read_text().split("\n")[:-1] == ["requeue 515151"]
@@ -333,14 +214,7 @@ def test_a_requeued_slurm_job_resumes_from_its_hpc_checkpoint(
     assert torch.load(hpc, map_location="cpu", weights_only=True)["global_step"] == 3
     assert not (run_dir / "metrics.json").exists()
 
-    second = subprocess.run(
-        _requeue_command(tiny_dataset, folder, 0),
-        env=launched["requeue_env"],
-        cwd=folder,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    second = run(0)
     assert second.returncode == 0, second.stderr[-3000:]
     assert f"Restored all states from the checkpoint at {hpc}" in second.stdout + second.stderr
     fits = [json.loads(line) for line in record.read_text().splitlines()]
@@ -352,9 +226,11 @@ def test_a_requeued_slurm_job_resumes_from_its_hpc_checkpoint(
 
 # ---------------------------------------------------------------------------------------------- submitit
 @pytest.mark.slow
-def test_submitit_local_runs_a_grid_each_point_a_job(launched: dict[str, Any]) -> None:
-    logs = launched["grid"] / "logs"
-    proc = launched["background"].result("grid")
+def test_submitit_local_runs_a_grid_each_point_a_job(tiny_dataset: Path, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    cmd = [sys.executable, "-m", "bev360.train", "-m", "hydra/launcher=submitit_local"]
+    cmd += [*_data(tiny_dataset, logs), *QUICK, "logger=none", "model.loss.gamma=0.0,2.0"]
+    proc = subprocess.run(cmd, env=_env(), cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (sweep,) = (logs / "debug" / "multiruns").iterdir()
     jobs = sorted((sweep / ".submitit").glob("*/*_submitted.pkl"))
@@ -368,10 +244,19 @@ def test_submitit_local_runs_a_grid_each_point_a_job(launched: dict[str, Any]) -
 
 
 @pytest.mark.slow
-def test_submitit_local_runs_an_optuna_study_each_trial_a_job(launched: dict[str, Any]) -> None:
-    logs = launched["study"] / "logs"
-    storage = f"journal:{launched['study'] / 'study.journal'}"
-    proc = launched["background"].result("study")
+def test_submitit_local_runs_an_optuna_study_each_trial_a_job(tiny_dataset: Path, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    storage = f"journal:{tmp_path / 'study.journal'}"
+    cmd = [
+        sys.executable,
+        "-m",
+        "bev360.train",
+        "hparams_search=gamma_optuna",
+        "hydra/launcher=submitit_local",
+    ]
+    cmd += [*_data(tiny_dataset, logs), *QUICK, "logger=none", "hydra.sweeper.n_trials=2"]
+    cmd += [f"hydra.sweeper.storage={storage}"]  # pruning kept: each job reports to its trial in the storage
+    proc = subprocess.run(cmd, env=_env(), cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
 
     import optuna
@@ -391,27 +276,52 @@ def test_submitit_local_runs_an_optuna_study_each_trial_a_job(launched: dict[str
         assert trial.intermediate_values == {0: pytest.approx(trial.value)}
 
 
+def _stand_in_study(
+    tmp_path: Path, *overrides: str, **env: str
+) -> tuple[subprocess.CompletedProcess[str], Any]:
+    """A 2-trial study of the sweeper tests' stand-in task (no training), each trial a submitit_local job.
+
+    Returns the sweep's process and the study as the storage holds it afterwards.
+    """
+    import optuna
+
+    from bev360.study import open_storage
+
+    storage = f"journal:{tmp_path / 'study.journal'}"
+    cmd = [sys.executable, "-m", "helpers.cluster", "study", "hparams_search=gamma_optuna"]
+    cmd += ["hydra/launcher=submitit_local", f"paths.log_dir={tmp_path / 'logs'}", "hydra.sweeper.n_trials=2"]
+    cmd += [f"hydra.sweeper.storage={storage}", "hydra.sweeper.study_name=s", *overrides]
+    proc = subprocess.run(cmd, env=_env(**env), cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    return proc, optuna.load_study(study_name="s", storage=open_storage(storage))
+
+
+#: optuna's ThresholdPruner(upper=-1) in place of the median pruner: any report of a [0, 1] metric prunes.
+PRUNE_AT_ONCE = [
+    "hydra.sweeper.pruner._target_=optuna.pruners.ThresholdPruner",
+    "~hydra.sweeper.pruner.n_startup_trials",
+    "hydra.sweeper.pruner.n_warmup_steps=0",
+    "+hydra.sweeper.pruner.upper=-1.0",
+]
+
+
 @pytest.mark.slow
-def test_submitit_jobs_pruned_by_the_study_end_pruned(launched: dict[str, Any]) -> None:
+def test_submitit_jobs_pruned_by_the_study_end_pruned(tmp_path: Path) -> None:
     from helpers.sweeper_task import objective
 
-    proc, study = _stand_in_study(launched, "pruned")
+    proc, study = _stand_in_study(tmp_path, *PRUNE_AT_ONCE)
     assert proc.returncode == 0, proc.stderr[-3000:]
     trials = [t for t in study.trials if t.state.name != "WAITING"]
     assert [t.state.name for t in trials] == ["PRUNED", "PRUNED"]  # each job judged by hydra.sweeper.pruner
     for trial in trials:
         assert trial.intermediate_values == {0: pytest.approx(objective(trial.params["model.loss.gamma"]))}
-        trial_dir = launched["pruned"] / "logs" / "optuna" / "s" / f"trial_{trial.number}"
-        assert not (trial_dir / "metrics.json").exists()
+        assert not (tmp_path / "logs" / "optuna" / "s" / f"trial_{trial.number}" / "metrics.json").exists()
 
 
 @pytest.mark.slow
-def test_a_submitit_job_killed_mid_trial_fails_its_trial_and_the_study_goes_on(
-    launched: dict[str, Any],
-) -> None:
+def test_a_submitit_job_killed_mid_trial_fails_its_trial_and_the_study_goes_on(tmp_path: Path) -> None:
     """Trial 1's job SIGKILLs itself (as the OOM killer would): no result comes back; the trial is FAIL with
     submitit's error, and the next trial completes the study."""
-    proc, study = _stand_in_study(launched, "killed")
+    proc, study = _stand_in_study(tmp_path, "hydra.sweeper.pruner=null", KILL_GAMMAS="5")
     assert proc.returncode == 0, proc.stderr[-3000:]
     trials = [t for t in study.trials if t.state.name != "WAITING"]
     assert [(t.state.name, t.params["model.loss.gamma"]) for t in trials] == [
@@ -426,21 +336,33 @@ def test_a_submitit_job_killed_mid_trial_fails_its_trial_and_the_study_goes_on(
 
 # ---------------------------------------------------------------------------------------------- torchrun
 @pytest.mark.slow
-def test_two_torchrun_nodes_test_as_one_process(launched: dict[str, Any], tmp_path: Path) -> None:
+def test_two_torchrun_nodes_test_as_one_process(tiny_dataset: Path, tmp_path: Path) -> None:
     """torchrun --nnodes=2 --nproc_per_node=1 on localhost (gloo): fit and test over two nodes, then the same
     checkpoint tested by one process gives the same test metrics."""
     from bev360.eval import evaluate
 
-    logs = launched["torchrun"] / "logs"
-    nodes = [launched["background"].result(f"node{rank}") for rank in range(2)]
-    for proc in nodes:
-        assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    logs = tmp_path / "logs"
+    port = free_port()
+    train = [*_data(tiny_dataset, logs), *QUICK, "logger=none", "trainer=ddp", "trainer.accelerator=cpu"]
+    train += ["trainer.devices=1", "trainer.num_nodes=2", "trainer.precision=32-true", "data.batch_size=1"]
+    nodes = []
+    for rank in range(2):
+        torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc_per_node=1"]
+        torchrun += [f"--node_rank={rank}", "--master_addr=127.0.0.1", f"--master_port={port}"]
+        torchrun += ["--rdzv-id=twonodes", "-m", "bev360.train", *train]
+        log = open(tmp_path / f"node{rank}.log", "w")  # noqa: SIM115 (closed below)
+        nodes.append((subprocess.Popen(torchrun, env=_env(), cwd=tmp_path, stdout=log, stderr=log), log))
+    for proc, log in nodes:
+        proc.wait(timeout=600)
+        log.close()
+    for rank, (proc, _) in enumerate(nodes):
+        assert proc.returncode == 0, (tmp_path / f"node{rank}.log").read_text()[-3000:]
     run_dir = logs / "debug" / "runs" / "torchrun-twonodes"
     # both nodes, one run dir
     assert sorted(p.name for p in (logs / "debug" / "runs").iterdir()) == [run_dir.name]
     record = read_record(run_dir / "metrics.json", legacy=False)
     assert record.stage == "test" and record.steps > 0
-    assert "GLOBAL_RANK: 1, MEMBER: 2/2" in nodes[1].stdout + nodes[1].stderr
+    assert "GLOBAL_RANK: 1, MEMBER: 2/2" in (tmp_path / "node1.log").read_text()
 
     try:
         single, _ = evaluate(
