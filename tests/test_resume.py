@@ -14,8 +14,6 @@ import shlex
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +38,6 @@ from bev360.callbacks import (
 )
 from bev360.data.datamodule import BEVDataLoader, ResumableRandomSampler
 from bev360.train import train
-from helpers.cluster import Background
 from helpers.config import fast_overrides
 
 # ----------------------------------------------------------------------------------------- atomic writes
@@ -252,14 +249,12 @@ KILL_RUN = [
 ]
 #: The kill: at the start of step 5's batch, once step 4's last.ckpt is written (epoch 2, batch 2 of 3).
 KILL_STEP = 4
-#: The loader settings the kill is tried with: in the training process, and in a worker process.
-WORKERS = (0, 1)
 
 
-def cli_command(
+def cli_run(
     tiny: Path, logs: Path, task: str, name: str, *overrides: str, kill_at: int | None = None
-) -> list[str]:
-    """``python -m bev360.train`` on the tiny data into ``<logs>/<task>/runs/<name>``.
+) -> Path:
+    """``python -m bev360.train`` on the tiny data into ``<logs>/<task>/runs/<name>``; returns the run dir.
 
     With ``kill_at``, the same entry point through ``helpers.kill_at``, which SIGKILLs it after that step.
     """
@@ -267,80 +262,43 @@ def cli_command(
     base = [o for o in fast_overrides(tiny, out, logs) if not o.startswith("paths.output_dir")]
     entry = ["bev360.train"] if kill_at is None else ["helpers.kill_at", str(kill_at)]
     command = [sys.executable, "-m", *entry, *KILL_RUN, *base, f"hydra.run.dir={out}", f"task_name={task}"]
-    return [*command, *overrides]
-
-
-def cli_env() -> dict[str, str]:
     tests = str(Path(__file__).resolve().parent)
-    return {
+    env = {
         **os.environ,
         "PYTHONWARNINGS": "ignore",
         "PYTHONPATH": os.pathsep.join(filter(None, [tests, os.environ.get("PYTHONPATH")])),
     }
+    proc = subprocess.run([*command, *overrides], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == (0 if kill_at is None else -signal.SIGKILL), proc.stderr[-3000:]
+    return out
 
 
 def load(run: Path) -> dict[str, Any]:
     return torch.load(run / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
 
 
-def run_dir(logs: Path, task: str, name: str) -> Path:
-    return logs / task / "runs" / name
-
-
 @pytest.fixture(scope="module")
-def sigkill_runs(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    """The kill-and-resume runs of both loader settings and the uninterrupted reference, in two waves.
-
-    The reference and the two killed runs are independent, so they start together; each resume waits for its own
-    killed run only. ``["reference"]`` is the reference's last.ckpt; ``[workers]`` holds that setting's
-    checkpoints at the kill (``"at_kill"``) and after the resume (``"resumed"``). The reference is in another
-    task, so ``ckpt_path=last`` never picks it.
-    """
-    folder = tmp_path_factory.mktemp("sigkill")
-    background = Background()
-    reference_logs = folder / "uninterrupted" / "logs"
-    logs = {workers: folder / f"workers{workers}" / "logs" for workers in WORKERS}
-    env = cli_env()
-    try:
-        background.start(
-            "reference", cli_command(tiny_dataset, reference_logs, "reference", "full"), folder, env=env
-        )
-        for workers in WORKERS:
-            loader = f"data.num_workers={workers}"
-            killed = cli_command(tiny_dataset, logs[workers], "resume", "a_killed", loader, kill_at=KILL_STEP)
-            background.start(f"killed{workers}", killed, folder, env=env)
-        runs: dict[Any, Any] = {}
-        for workers in WORKERS:
-            proc = background.result(f"killed{workers}")
-            assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
-            runs[workers] = {"at_kill": load(run_dir(logs[workers], "resume", "a_killed"))}
-            loader = f"data.num_workers={workers}"
-            resume = cli_command(tiny_dataset, logs[workers], "resume", "b_resumed", "ckpt_path=last", loader)
-            background.start(f"resumed{workers}", resume, folder, env=env)
-        proc = background.result("reference")
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        runs["reference"] = load(run_dir(reference_logs, "reference", "full"))
-        for workers in WORKERS:
-            proc = background.result(f"resumed{workers}")
-            assert proc.returncode == 0, proc.stderr[-3000:]
-            runs[workers]["resumed"] = load(run_dir(logs[workers], "resume", "b_resumed"))
-        yield runs
-    finally:
-        background.stop()
+def uninterrupted(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The reference: the same run, never killed (in another task, so ckpt_path=last never picks it)."""
+    logs = tmp_path_factory.mktemp("uninterrupted") / "logs"
+    return load(cli_run(tiny_dataset, logs, "reference", "full"))
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("workers", WORKERS)
+@pytest.mark.parametrize("workers", [0, 1])
 def test_sigkilled_run_resumes_to_the_same_step_lr_and_weights(
-    sigkill_runs: dict[Any, Any], workers: int
+    tiny_dataset: Path, tmp_path: Path, uninterrupted: dict[str, Any], workers: int
 ) -> None:
-    at_kill = sigkill_runs[workers]["at_kill"]
+    logs = tmp_path / "logs"
+    loader = f"data.num_workers={workers}"
+    killed = cli_run(tiny_dataset, logs, "resume", "a_killed", loader, kill_at=KILL_STEP)
+    at_kill = load(killed)
     assert at_kill["global_step"] == KILL_STEP and at_kill["epoch"] == 1  # killed mid-epoch 2, not at its end
     position = at_kill["Dur360BEVDataModule"]["train_loader"]  # the loader's place in that epoch was saved
     assert position["_iterator_finished"] is False
-    resumed = sigkill_runs[workers]["resumed"]
+    resumed = load(cli_run(tiny_dataset, logs, "resume", "b_resumed", "ckpt_path=last", loader))
 
-    full = sigkill_runs["reference"]
+    full = uninterrupted
     assert resumed["global_step"] == full["global_step"] == 6
     assert resumed["epoch"] == full["epoch"]
     lr = [s["_last_lr"] for s in resumed["lr_schedulers"]]
@@ -371,48 +329,27 @@ def test_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [tests, os.environ.get("PYTHONPATH")]))}
 
 
-def signal_overrides(tiny: Path, logs: Path, task: str) -> list[str]:
-    base = [o for o in fast_overrides(tiny, logs, logs) if not o.startswith("paths.output_dir")]
-    return [*SIGNAL_RUN, *base, f"task_name={task}"]
-
-
-@pytest.fixture(scope="module")
-def signalled(tiny_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[int, Any]]:
-    """``python -m bev360.train`` (through ``helpers.kill_at pause``) sent SIGINT, and another sent SIGTERM, each
-    while it waits mid-epoch; the two runs are independent, so they run together.
-
-    ``[signum]`` is ``(process, overrides, logs)``: the ended process with its output (stdout and stderr as one),
-    the run's overrides, and its log dir (task ``ctrl_c`` for SIGINT, ``sigterm`` for SIGTERM).
-    """
+def signalled_run(
+    tiny: Path, logs: Path, task: str, signum: int
+) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """``python -m bev360.train`` (through ``helpers.kill_at pause``) sent ``signum`` while it waits mid-epoch."""
     from helpers.kill_at import PAUSE_MARKER
 
-    folder = tmp_path_factory.mktemp("signalled")
-    background = Background()
-    runs = {signal.SIGINT: "ctrl_c", signal.SIGTERM: "sigterm"}
-    overrides = {
-        signum: signal_overrides(tiny_dataset, folder / task / "logs", task) for signum, task in runs.items()
-    }
-    try:
-        for signum, task in runs.items():
-            command = [sys.executable, "-m", "helpers.kill_at", "pause", str(PAUSE_STEP), *overrides[signum]]
-            background.start(task, command, folder, env=test_env(), merge_stderr=True)
-        waiting = dict(runs)
-        deadline = time.monotonic() + 600
-        while waiting and time.monotonic() < deadline:  # until each run waits for its signal (or ends)
-            for signum, task in list(waiting.items()):
-                proc = background.started[task][0]
-                if PAUSE_MARKER in (folder / f"{task}.out").read_text(errors="replace"):
-                    proc.send_signal(signum)
-                    del waiting[signum]
-                elif proc.poll() is not None:
-                    del waiting[signum]
-            time.sleep(0.05)
-        yield {
-            signum: (background.result(task), overrides[signum], folder / task / "logs")
-            for signum, task in runs.items()
-        }
-    finally:
-        background.stop()
+    base = [o for o in fast_overrides(tiny, logs, logs) if not o.startswith("paths.output_dir")]
+    overrides = [*SIGNAL_RUN, *base, f"task_name={task}"]
+    command = [sys.executable, "-m", "helpers.kill_at", "pause", str(PAUSE_STEP), *overrides]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=test_env()
+    )
+    assert proc.stdout is not None
+    lines = []
+    for line in proc.stdout:  # blocks until the run waits for the signal (or ends)
+        lines.append(line)
+        if line.startswith(PAUSE_MARKER):
+            proc.send_signal(signum)
+            break
+    rest, _ = proc.communicate(timeout=600)
+    return subprocess.CompletedProcess(command, proc.returncode, "".join(lines) + rest, ""), overrides
 
 
 def run_dirs(logs: Path, task: str) -> list[Path]:
@@ -420,9 +357,10 @@ def run_dirs(logs: Path, task: str) -> list[Path]:
 
 
 def test_ctrl_c_mid_epoch_saves_the_step_prints_the_resume_command_and_that_resumes_in_place(
-    signalled: dict[int, Any],
+    tiny_dataset: Path, tmp_path: Path
 ) -> None:
-    stopped, overrides, logs = signalled[signal.SIGINT]
+    logs = tmp_path / "logs"
+    stopped, overrides = signalled_run(tiny_dataset, logs, "ctrl_c", signal.SIGINT)
     assert stopped.returncode == 130, stopped.stdout[-3000:]
     (run,) = run_dirs(logs, "ctrl_c")
     last = run / "checkpoints" / "last.ckpt"
@@ -463,8 +401,9 @@ def test_ctrl_c_mid_epoch_saves_the_step_prints_the_resume_command_and_that_resu
     assert (run / "metrics.json").read_bytes() == written
 
 
-def test_sigterm_mid_epoch_saves_the_step_and_exits_143(signalled: dict[int, Any]) -> None:
-    stopped, _, logs = signalled[signal.SIGTERM]
+def test_sigterm_mid_epoch_saves_the_step_and_exits_143(tiny_dataset: Path, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    stopped, _ = signalled_run(tiny_dataset, logs, "sigterm", signal.SIGTERM)
     assert stopped.returncode == 143, stopped.stdout[-3000:]
     (run,) = run_dirs(logs, "sigterm")
     assert load(run)["global_step"] == PAUSE_STEP + 1

@@ -1,7 +1,7 @@
 """One machine standing in for a cluster: faked SLURM variables, a fake ``scontrol``, a requeue signal, torchrun.
 
 ``python -m helpers.cluster SIGNAL_STEP RECORD [train overrides]`` (``PYTHONPATH=tests``) runs the real
-``bev360.train`` entry point with ``helpers.kill_at.SignalAtStep`` added as ``+callbacks.requeue``: it appends the global step each
+``bev360.train`` entry point with ``SignalAtStep`` added as ``+callbacks.requeue``: it appends the global step each
 fit starts from to ``RECORD`` (one JSON line per fit) and, with ``SIGNAL_STEP`` > 0, sends this process the SLURM
 requeue signal once the fit has made that many optimizer steps, as ``sbatch --signal=SIGUSR1@90`` would before
 the time limit.
@@ -9,22 +9,20 @@ the time limit.
 ``python -m helpers.cluster study [overrides]`` is ``python -m helpers.sweeper_task`` (the stand-in training of
 the sweeper's tests) whose job SIGKILLs its own process first at every γ listed in ``$KILL_GAMMAS``
 (comma-separated, as ``%g`` prints them), as the OOM killer or a lost node ends a job: nothing returns from it.
-
-This module does not import Lightning (the callback lives in ``helpers.kill_at``): every process of the stand-in
-study (the sweep and each submitit job, which imports this module to unpickle its task) would pay for it.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import stat
-import subprocess
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import lightning as L
 
 #: The variable listing the γ values at which :func:`stand_in_task` kills its own process.
 KILL_ENV = "KILL_GAMMAS"
@@ -81,46 +79,24 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-class Background:
-    """Subprocesses started together and awaited one by one, so independent slow commands overlap.
+class SignalAtStep(L.Callback):
+    """Record each fit's starting global step in ``record``; send ``SIGUSR1`` to this process at step ``step``.
 
-    Each command's output goes to files (not pipes, which a command nobody reads yet could fill and block on).
+    ``step`` <= 0 never signals. The signal goes out once, from ``on_train_batch_end`` of the batch whose optimizer
+    step makes ``trainer.global_step == step``; Lightning's handler runs there and then.
     """
 
-    def __init__(self) -> None:
-        self.started: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
+    def __init__(self, step: int, record: str) -> None:
+        super().__init__()
+        self.step, self.record = int(step), record
 
-    def start(
-        self, name: str, command: Sequence[str], folder: Path, merge_stderr: bool = False, **popen: Any
-    ) -> None:
-        """Start ``command`` as ``name``; its stdout and stderr go to ``folder/<name>.out`` and ``.err``.
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        with open(self.record, "a") as f:
+            f.write(json.dumps({"start_step": trainer.global_step, "pid": os.getpid()}) + "\n")
 
-        With ``merge_stderr``, both go to ``.out`` in the order written (``.err`` stays empty).
-        """
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f"{name}.out", "wb") as out, open(folder / f"{name}.err", "wb") as err:
-            stderr = subprocess.STDOUT if merge_stderr else err
-            self.started[name] = (subprocess.Popen(list(command), stdout=out, stderr=stderr, **popen), folder)
-
-    def result(self, name: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-        """Wait for ``name`` and return its exit status and output (``TimeoutExpired`` once it is killed)."""
-        proc, folder = self.started[name]
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()  # a killed command's -9 must not read as a result (the requeue test expects -9)
-            proc.wait()
-            raise
-        out = (folder / f"{name}.out").read_text(errors="replace")
-        err = (folder / f"{name}.err").read_text(errors="replace")
-        return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-
-    def stop(self) -> None:
-        """Kill whatever is still running (a test failed before waiting for it)."""
-        for proc, _ in self.started.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
+        if self.step > 0 and trainer.global_step == self.step:
+            os.kill(os.getpid(), signal.SIGUSR1)
 
 
 def stand_in_task(cfg: Any) -> float:
@@ -133,7 +109,7 @@ def stand_in_task(cfg: Any) -> float:
 
 
 def main(argv: list[str]) -> None:
-    """Register ``helpers.kill_at.SignalAtStep`` and run ``bev360.train`` with it (signal step ``argv[0]``, record ``argv[1]``);
+    """Register ``SignalAtStep`` and run ``bev360.train`` with it (signal step ``argv[0]``, record ``argv[1]``);
     ``study`` first: the stand-in Hydra app of :func:`stand_in_task` on the rest."""
     if argv[:1] == ["study"]:
         import hydra
@@ -147,7 +123,7 @@ def main(argv: list[str]) -> None:
     from bev360 import train as train_module
     from bev360.runs import null_group_overrides
 
-    target = registry.register("helpers.kill_at.SignalAtStep")  # the importable path, also under `-m`
+    target = registry.register("helpers.cluster.SignalAtStep")  # the importable path, also under `-m`
     step, record, overrides = argv[0], argv[1], argv[2:]
     sys.argv = [
         sys.argv[0],

@@ -11,14 +11,10 @@ every other respect.
 step ``step`` and waits there until the run's ``InterruptCheckpoint`` has received a signal, so a test can send
 SIGINT or SIGTERM at a known step without timing anything. The callback is added in code, not as an override, so the
 run's overrides (and the resume command it prints) are exactly those given.
-
-``SignalAtStep(step, record)`` sends the SLURM requeue signal at a step (``python -m helpers.cluster``, which
-stays free of Lightning, registers it).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sys
@@ -42,26 +38,6 @@ class KillAtStep(L.Callback):
             sys.stdout.flush()
             sys.stderr.flush()
             os.kill(os.getpid(), signal.SIGKILL)
-
-
-class SignalAtStep(L.Callback):
-    """Record each fit's starting global step in ``record``; send ``SIGUSR1`` to this process at step ``step``.
-
-    ``step`` <= 0 never signals. The signal goes out once, from ``on_train_batch_end`` of the batch whose optimizer
-    step makes ``trainer.global_step == step``; Lightning's handler runs there and then.
-    """
-
-    def __init__(self, step: int, record: str) -> None:
-        super().__init__()
-        self.step, self.record = int(step), record
-
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        with open(self.record, "a") as f:
-            f.write(json.dumps({"start_step": trainer.global_step, "pid": os.getpid()}) + "\n")
-
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
-        if self.step > 0 and trainer.global_step == self.step:
-            os.kill(os.getpid(), signal.SIGUSR1)
 
 
 #: The line ``PauseAtStep`` prints (then the step) when it starts waiting for a signal.
