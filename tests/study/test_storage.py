@@ -118,50 +118,21 @@ CLIS = {
 }
 
 
-FAULTS = [corrupt_sqlite, garbage_journal, locked_sqlite]
-
-
-@pytest.fixture(scope="module")
-def unreadable_storage_runs(tmp_path_factory):
-    """Every CLI run once on every faulty storage, all side by side (each in a folder of its own; the lock of
-    ``locked_sqlite`` is held until they have all exited): ``{(cli, fault name): (process, path, folder)}``."""
-    runs, holders = {}, []
-    try:
-        for cli in sorted(CLIS):
-            for fault in FAULTS:
-                tmp = tmp_path_factory.mktemp(f"{cli}-{fault.__name__}")
-                url, path, holder = fault(tmp)
-                if holder is not None:
-                    holders.append(holder)
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", *CLIS[cli](tmp, url)],
-                    cwd=REPO,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                )
-                runs[cli, fault.__name__] = (proc, path, tmp)
-        results = {}
-        for key, (proc, path, tmp) in runs.items():
-            stdout, stderr = proc.communicate(timeout=300)
-            results[key] = (
-                subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr),
-                path,
-                tmp,
-            )
-    finally:
-        for proc, _, _ in runs.values():
-            proc.kill()
-            proc.wait()
-        for holder in holders:
-            holder.close()
-    return results
-
-
-@pytest.mark.parametrize("fault", FAULTS, ids=lambda f: f.__name__)
+@pytest.mark.parametrize("fault", [corrupt_sqlite, garbage_journal, locked_sqlite], ids=lambda f: f.__name__)
 @pytest.mark.parametrize("cli", sorted(CLIS))
-def test_unreadable_storage_is_a_clear_error_with_exit_status_2(unreadable_storage_runs, cli, fault):
-    proc, path, tmp_path = unreadable_storage_runs[cli, fault.__name__]
+def test_unreadable_storage_is_a_clear_error_with_exit_status_2(tmp_path, cli, fault):
+    url, path, holder = fault(tmp_path)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", *CLIS[cli](tmp_path, url)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        if holder is not None:
+            holder.close()
     assert proc.returncode == 2, proc.stderr[-3000:]
     assert path in proc.stderr and "Traceback" not in proc.stderr + proc.stdout
     expected = {"locked_sqlite": "locked", "corrupt_sqlite": "not a database", "garbage_journal": "journal"}
