@@ -10,7 +10,6 @@ import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -597,84 +596,24 @@ def test_the_command_line_names_missing_required_options() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- files are data
-def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    """``python -m bev360.predict ARGS`` from ``cwd``, as a user runs it."""
-    return subprocess.run(
-        [sys.executable, "-m", "bev360.predict", *args],
+def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
+    ckpt: Path, raw_frames: Path, tmp_path: Path
+) -> None:
+    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=True)
+    marker = tmp_path / "called"
+    checkpoint[CONFIG_KEY]["model"]["loss"] = marker_node("builtins.open", marker)
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(checkpoint, crafted)
+    out, cwd = tmp_path / "out", tmp_path / "cwd"
+    cwd.mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.predict", f"ckpt_path={crafted}", f"input={raw_frames}", f"out={out}"],
         cwd=cwd,
         env={**os.environ, "PYTHONPATH": str(REPO / "src")},
         capture_output=True,
         text=True,
         timeout=300,
     )
-
-
-#: Command-line runs at once: each is its own process, mostly the import of torch, so a few side by side fill
-#: the cores while the memory of a few interpreters stays small.
-CLI_PARALLEL = 3
-
-
-class CliRun:
-    """One finished ``python -m bev360.predict`` run of ``cli_runs``: its process and the paths it was given."""
-
-    def __init__(self, proc: subprocess.CompletedProcess[str], paths: dict[str, Path]) -> None:
-        self.proc, self.paths = proc, paths
-
-
-@pytest.fixture(scope="module")
-def cli_runs(ckpt: Path, raw_frames: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, CliRun]:
-    """Every command-line run of this module's tests, each in a folder of its own, started together (they are
-    independent processes); the tests below assert on theirs."""
-    cases: dict[str, tuple[list[str], dict[str, Path]]] = {}
-
-    # a checkpoint whose stored config names an unregistered target (which would create ``marker``)
-    root = tmp_path_factory.mktemp("cli_crafted")
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=True)
-    marker = root / "called"
-    checkpoint[CONFIG_KEY]["model"]["loss"] = marker_node("builtins.open", marker)
-    crafted = root / "crafted.ckpt"
-    torch.save(checkpoint, crafted)
-    paths = {"crafted": crafted, "marker": marker, "out": root / "out", "cwd": root / "cwd"}
-    cases["crafted"] = ([f"ckpt_path={crafted}", f"input={raw_frames}", f"out={paths['out']}"], paths)
-
-    for missing in ("ckpt_path", "input"):
-        root = tmp_path_factory.mktemp(f"cli_missing_{missing}")
-        given = {"ckpt_path": ckpt, "input": raw_frames, missing: root / "nowhere" / missing}
-        paths = {**given, "out": root / "out", "cwd": root / "cwd"}
-        cases[f"missing {missing}"] = (
-            [*(f"{k}={v}" for k, v in given.items()), f"out={paths['out']}"],
-            paths,
-        )
-
-    for case in ("no options", "out is a file"):
-        root = tmp_path_factory.mktemp("cli_refused")
-        target = root / "results.txt"
-        target.write_text("kept\n")
-        args = [] if case == "no options" else [f"ckpt_path={ckpt}", f"input={raw_frames}", f"out={target}"]
-        cases[case] = (args, {"target": target, "cwd": root / "cwd"})
-
-    root = tmp_path_factory.mktemp("cli_non_ascii")
-    folder = root / "frames ü"
-    folder.mkdir()
-    frame = folder / "frame ü,1.png"
-    shutil.copy(raw_frames / f"{layout.stem(0)}.png", frame)
-    out = root / "out ü,1"
-    quoted = [f"ckpt_path={ckpt}", f'input="{frame}"', f"out='{out}'"]
-    paths = {"folder": folder, "frame": frame, "out": out, "cwd": root / "cwd"}
-    cases["non-ascii"] = ([*quoted, "progress=false", "png=false"], paths)
-
-    for _, paths in cases.values():
-        paths["cwd"].mkdir()
-    with ThreadPoolExecutor(max_workers=CLI_PARALLEL) as pool:
-        started = {name: pool.submit(_cli, args, paths["cwd"]) for name, (args, paths) in cases.items()}
-        return {name: CliRun(future.result(), cases[name][1]) for name, future in started.items()}
-
-
-def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
-    cli_runs: dict[str, CliRun],
-) -> None:
-    run = cli_runs["crafted"]
-    proc, crafted, marker, out, cwd = (run.proc, *(run.paths[k] for k in ("crafted", "marker", "out", "cwd")))
     assert proc.returncode == 2, proc.stderr
     assert "error: UnregisteredTargetError" in proc.stderr
     assert "model.loss._target_ = 'builtins.open'" in proc.stderr and "Traceback" not in proc.stderr
@@ -687,19 +626,38 @@ def test_a_crafted_checkpoint_is_refused_with_a_nonzero_exit_and_no_output(
 
 @pytest.mark.parametrize("missing", ["ckpt_path", "input"])
 def test_a_missing_checkpoint_or_input_is_one_line_and_creates_no_output_folder(
-    cli_runs: dict[str, CliRun], missing: str
+    ckpt: Path, raw_frames: Path, tmp_path: Path, missing: str
 ) -> None:
-    run = cli_runs[f"missing {missing}"]
-    proc, out, cwd = run.proc, run.paths["out"], run.paths["cwd"]
-    assert proc.returncode == 2, proc.stderr
-    assert proc.stderr.startswith(f"error: {missing}={run.paths[missing]}: no such file or folder"), (
-        proc.stderr
+    paths = {"ckpt_path": ckpt, "input": raw_frames, missing: tmp_path / "nowhere" / missing}
+    out, cwd = tmp_path / "out", tmp_path / "cwd"
+    cwd.mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bev360.predict", *(f"{k}={v}" for k, v in paths.items()), f"out={out}"],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: {missing}={paths[missing]}: no such file or folder"), proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists() and not any(cwd.iterdir())
 
 
 # ---------------------------------------------------------------------------------------------- more bad input
+def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``python -m bev360.predict ARGS`` from ``cwd``, as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "bev360.predict", *args],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO / "src")},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
 def test_a_small_png_declaring_a_huge_frame_is_refused_before_it_is_decoded(
     run_predict: PredictFn, raw_frames: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -739,10 +697,14 @@ def test_out_naming_a_file_is_refused_in_one_line_naming_out(
 
 @pytest.mark.parametrize("case", ["no options", "out is a file"])
 def test_the_command_line_refuses_in_one_line_with_exit_status_2(
-    cli_runs: dict[str, CliRun], case: str
+    ckpt: Path, raw_frames: Path, tmp_path: Path, case: str
 ) -> None:
-    run = cli_runs[case]
-    proc, target, cwd = run.proc, run.paths["target"], run.paths["cwd"]
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    target = tmp_path / "results.txt"
+    target.write_text("kept\n")
+    args = [] if case == "no options" else [f"ckpt_path={ckpt}", f"input={raw_frames}", f"out={target}"]
+    proc = _cli(args, cwd)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -758,10 +720,13 @@ def test_the_command_line_refuses_in_one_line_with_exit_status_2(
 
 
 def test_a_path_with_non_ascii_characters_and_a_comma_quoted_for_hydra_is_predicted(
-    ckpt: Path, cli_runs: dict[str, CliRun]
+    ckpt: Path, raw_frames: Path, tmp_path: Path
 ) -> None:
-    run = cli_runs["non-ascii"]
-    folder, frame, out = run.paths["folder"], run.paths["frame"], run.paths["out"]
+    folder = tmp_path / "frames ü"
+    folder.mkdir()
+    frame = folder / "frame ü,1.png"
+    shutil.copy(raw_frames / f"{layout.stem(0)}.png", frame)
+    out = tmp_path / "out ü,1"
     quoted = [f"ckpt_path={ckpt}", f'input="{frame}"', f"out='{out}'"]
     assert command_line_problems(["predict", *quoted]) == []
     missing = command_line_problems(
@@ -770,7 +735,9 @@ def test_a_path_with_non_ascii_characters_and_a_comma_quoted_for_hydra_is_predic
     assert missing == [
         f"input={folder}/missing ü,2.png: no such file or folder (expected an image, folder or video)"
     ]
-    proc = run.proc
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    proc = _cli([*quoted, "progress=false", "png=false"], cwd)
     assert proc.returncode == 0, proc.stderr
     with np.load(out / "frame ü,1.npz") as data:
         assert str(data["source"]) == str(frame)
