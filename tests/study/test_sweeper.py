@@ -27,19 +27,10 @@ ENQUEUED = [0.0, 5.0, 2.0, 1.0]  # conf/hparams_search/gamma_optuna.yaml
 
 
 # ----------------------------------------------------------------------------- the sweeper, stand-in task
-def run_study(
-    tmp_path,
-    *overrides,
-    module="helpers.sweeper_task",
-    env=None,
-    study="s",
-    storage=None,
-    spec="gamma_optuna",
-):
-    """Run ``python -m <module> hparams_search=<spec>`` on a study in tmp_path; returns the process."""
-    cmd, full_env = study_command(
-        tmp_path, *overrides, module=module, env=env, study=study, storage=storage, spec=spec
-    )
+def run_study(tmp_path, *overrides, **kwargs):
+    """Run ``python -m <module> hparams_search=<spec>`` on a study in tmp_path (options: ``study_command``);
+    returns the process."""
+    cmd, full_env = study_command(tmp_path, *overrides, **kwargs)
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, env=full_env)
 
 
