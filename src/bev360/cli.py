@@ -42,6 +42,8 @@ class ConfigOptionError(UserError, ValueError):
 def key_paths(node: Any, prefix: str = "") -> Iterator[str]:
     """Every dotted key path of a config (nodes and leaves), without resolving interpolations."""
     if isinstance(node, DictConfig):
+        if node._is_missing() or node._is_none() or node._is_interpolation():
+            return  # nothing under it without resolving
         items: Iterable[tuple[Any, Any]] = ((k, node._get_node(k)) for k in node.keys())
     elif isinstance(node, Mapping):
         items = node.items()

@@ -11,7 +11,6 @@ trial that tries it.
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -47,6 +46,8 @@ def check_keys(params: Mapping[str, Any] | None, arguments: Sequence[str], confi
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import OverrideType
 
+    from bev360.cli import key_paths, nearest_key
+
     parser = OverridesParser.create()
     entries = [
         ("hydra.sweeper.params", f"{key}={_param_text(key, value)}") for key, value in (params or {}).items()
@@ -69,9 +70,9 @@ def check_keys(params: Mapping[str, Any] | None, arguments: Sequence[str], confi
             or _has_key(config, key)
         ):
             continue
-        known = known if known is not None else [*_config_keys(config), *sorted(groups)]
-        near = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
-        hint = f"did you mean {near[0]}?" if near else "see `python -m bev360.train --cfg job` for the keys"
+        known = known if known is not None else [*key_paths(config), *sorted(groups)]
+        near = nearest_key(key, known)
+        hint = f"did you mean {near}?" if near else "see `python -m bev360.train --cfg job` for the keys"
         raise UnknownParamError(
             f"{where}: {key} is no key of the config; {hint} (no study was created or changed)"
         )
@@ -94,17 +95,6 @@ def _has_key(node: Any, key: str) -> bool:
         else:
             return False  # a plain value has no keys under it
     return True
-
-
-def _config_keys(node: Any, prefix: str = "") -> list[str]:
-    """Every dotted key of the mappings in ``node``, unresolved."""
-    if not isinstance(node, DictConfig) or node._is_missing() or node._is_none() or node._is_interpolation():
-        return []
-    out = []
-    for key in node.keys():
-        path = f"{prefix}{key!s}"
-        out += [path, *_config_keys(node._get_node(key), f"{path}.")]
-    return out
 
 
 def hydra_value(value: Any) -> str:
