@@ -159,3 +159,14 @@ def test_commands_refuse_in_one_line_with_exit_2_and_no_run_folder(tmp_path, mod
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
     assert not logs.exists()  # checked before Hydra made a run folder
+
+
+def test_adding_a_key_that_exists_names_the_plain_override():
+    with pytest.raises(
+        ConfigKeyError, match=r"seed already exists: set it with seed=\.\.\. \(without the \+\)"
+    ):
+        check(["+seed=1"])
+
+
+def test_force_adding_a_key_that_exists_is_a_plain_change(tiny_dataset):
+    check([f"data.root={tiny_dataset}", "++model.loss.gamma=3"])
